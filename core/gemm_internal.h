@@ -1,0 +1,28 @@
+// Internal interface between the GEMM front end (core/gemm.cpp) and its back ends. Not for other callers.
+#pragma once
+
+#include <cstdint>
+
+namespace wm::gemm::detail {
+
+// A normalized problem: M, N, K >= 1, alpha != 0, C does not alias A or B. The back ends compute
+// C = alpha * A·B + beta * C with beta == 0 meaning "C is write-only".
+template <class T>
+struct Problem {
+  int64_t M, N, K;
+  T alpha;
+  const T* A;
+  int64_t rs_a, cs_a;
+  const T* B;
+  int64_t rs_b, cs_b;
+  T beta;
+  T* C;
+  int64_t rs_c, cs_c;
+};
+
+// GotoBLAS-style packed GEMM with AVX-512 micro-kernels, run on `threads` OpenMP threads (1 = on the
+// calling thread, no parallel region). Only defined in builds with __AVX512F__.
+template <class T>
+void gemm_avx512(const Problem<T>& p, int threads);
+
+}  // namespace wm::gemm::detail

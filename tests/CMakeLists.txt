@@ -1,0 +1,23 @@
+# One test executable per tests/test_*.cpp file, each registered with ctest.
+if(WMVS_BUILD_TESTS)
+  find_package(GTest REQUIRED)
+  include(GoogleTest)
+  file(GLOB WMVS_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/test_*.cpp)
+  foreach(src ${WMVS_TEST_SOURCES})
+    get_filename_component(name ${src} NAME_WE)
+    add_executable(${name} ${src})
+    target_link_libraries(${name} PRIVATE wmvs_nn wmvs_core GTest::gtest_main GTest::gmock)
+    target_compile_definitions(${name} PRIVATE WMVS_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+    gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60)
+  endforeach()
+endif()
+
+# Benchmarks are plain executables (never timed tests); see BENCHMARKS.md.
+if(WMVS_BUILD_BENCHMARKS)
+  file(GLOB WMVS_BENCH_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/bench/bench_*.cpp)
+  foreach(src ${WMVS_BENCH_SOURCES})
+    get_filename_component(name ${src} NAME_WE)
+    add_executable(${name} ${src})
+    target_link_libraries(${name} PRIVATE wmvs_nn wmvs_core)
+  endforeach()
+endif()
