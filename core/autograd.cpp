@@ -1,5 +1,6 @@
 #include "core/autograd.h"
 
+#include <cstdlib>
 #include <stdexcept>
 #include <unordered_set>
 
@@ -32,6 +33,18 @@ void set_history(const Tensor& out, std::shared_ptr<Node> node) { out.impl()->gr
 Tensor grad_buffer(const Tensor& t) {
   TensorImpl* impl = t.impl();
   if (!impl->grad) impl->grad = Tensor::zeros(impl->shape, impl->dtype).impl_ptr();
+  return Tensor(impl->grad);
+}
+
+Tensor grad_target(const Tensor& t, bool& fresh) {
+  TensorImpl* impl = t.impl();
+  static bool off = getenv("WM_NOFRESH");
+  if (off) {
+    fresh = false;
+    return grad_buffer(t);
+  }
+  fresh = !impl->grad;
+  if (fresh) impl->grad = Tensor::empty(impl->shape, impl->dtype).impl_ptr();
   return Tensor(impl->grad);
 }
 

@@ -43,6 +43,11 @@ void set_history(const Tensor& out, std::shared_ptr<Node> node);
 // The gradient buffer of `t`: contiguous, t's shape and dtype, created zero-filled on first use.
 Tensor grad_buffer(const Tensor& t);
 
+// grad_buffer(t) for an op that is about to write all of it: when t has no gradient yet the buffer is
+// created WITHOUT the zero fill and `fresh` is set, and the caller must store every element (the same
+// as adding into zeros) instead of adding. Saves a memset and a read of every activation gradient.
+Tensor grad_target(const Tensor& t, bool& fresh);
+
 // Helper for ops: builds node N with the given inputs and attaches it to `out` when history is needed.
 template <class N, class... Args>
 N* record(const Tensor& out, std::vector<Tensor> inputs, Args&&... args) {

@@ -66,10 +66,14 @@ void Optimizer::set_lr(double lr) {
   lr_ = lr;
 }
 
-void Optimizer::zero_grad() {
+void Optimizer::zero_grad(bool set_to_none) {
   for (const ParamRef& p : params_) {
     Tensor g = p.param.grad();
     if (!g.defined()) continue;
+    if (set_to_none) {
+      Tensor(p.param).clear_grad();
+      continue;
+    }
     if (g.is_contiguous()) {
       char* d = static_cast<char*>(g.raw_data());
       const int64_t bytes = g.numel() * int64_t(dtype_size(g.dtype()));

@@ -38,7 +38,10 @@ class Optimizer {
 
   virtual void step() = 0;
   // Zeroes every defined gradient in place (buffers are kept and reused); undefined ones stay undefined.
-  void zero_grad();
+  // Clears every gradient before the next backward. By default the gradients are released (as PyTorch's
+  // set_to_none): the next backward then writes them without a zero fill, and the caching allocator hands
+  // the same memory back. With set_to_none = false the buffers are kept and zero-filled.
+  void zero_grad(bool set_to_none = true);
 
   double lr() const { return lr_; }
   void set_lr(double lr);

@@ -22,6 +22,23 @@ struct StridedViewNode : Node {
   const char* name() const override { return op; }
   void backward(const Tensor& g) override {
     if (!inputs[0].requires_grad()) return;
+    TensorImpl* in = inputs[0].impl();
+    if (!in->grad && offset == 0 && shape.numel() == in->shape.numel() &&
+        strides == contiguous_strides(shape)) {
+      // A view that keeps the contiguous element order (view/reshape/unsqueeze/squeeze) and an input
+      // with no gradient yet: the output's gradient buffer becomes the input's, no copy. The engine
+      // drops the output's reference right after this node runs.
+      in->grad = make_view(g, in->shape, contiguous_strides(in->shape), g.offset()).impl_ptr();
+      return;
+    }
+    if (!in->grad && shape.numel() == in->shape.numel()) {
+      // A one-to-one view (permute, transpose): copy the gradient through it, no zero fill and add.
+      Tensor gb = Tensor::empty(in->shape, in->dtype);
+      NoGradGuard ng;
+      make_view(gb, shape, strides, gb.offset() + offset).copy_(g);
+      in->grad = gb.impl_ptr();
+      return;
+    }
     Tensor gb = grad_buffer(inputs[0]);
     accumulate_(make_view(gb, shape, strides, gb.offset() + offset), g);
   }

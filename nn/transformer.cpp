@@ -17,13 +17,8 @@ Tensor MultiheadAttention::forward(const Tensor& x, bool causal, const Tensor& k
   if (x.dim() != 3 || x.size(2) != dim)
     throw std::invalid_argument("MultiheadAttention: expected (B,T," + std::to_string(dim) + "), got " +
                                 x.shape().str());
-  int64_t B = x.size(0), T = x.size(1), Dh = dim / heads;
-  // (B,T,3D) -> (3,B,H,T,Dh) as a view; q, k, v are strided views of the one projection.
-  Tensor proj = qkv->forward(x).view({B, T, 3, heads, Dh}).permute({2, 0, 3, 1, 4});
-  Tensor att = scaled_dot_product_attention(proj.select(0, 0), proj.select(0, 1), proj.select(0, 2), causal,
-                                            key_padding_mask);
-  // att is (B,H,T,Dh) stored as (B,T,H,Dh): merging heads is a free view.
-  return out->forward(att.permute({0, 2, 1, 3}).reshape({B, T, dim}));
+  // q, k and v come from one fused projection; the attention kernel reads and writes them in place.
+  return out->forward(self_attention_qkv(qkv->forward(x), heads, causal, key_padding_mask));
 }
 
 TransformerEncoderLayer::TransformerEncoderLayer(const TransformerConfig& cfg, Rng& rng)

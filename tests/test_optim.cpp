@@ -218,12 +218,22 @@ TEST(Adam, SkipsParametersWithoutGradient) {
 
 // ---------------------------------------------------------------------------------------------- zero_grad
 
+TEST(Optimizer, ZeroGradReleasesGradientsByDefault) {
+  Tensor a = param({1.0, 2.0}, DType::F32);
+  set_grad(a, {5.0, 6.0});
+  SGD opt({{"a", a}}, {.lr = 0.1});
+  opt.zero_grad();
+  EXPECT_FALSE(a.grad().defined());
+  opt.step();  // no gradient: the parameter is skipped
+  EXPECT_EQ(a.to_vector(), (std::vector<double>{1.0, 2.0}));
+}
+
 TEST(Optimizer, ZeroGradKeepsBuffers) {
   Tensor a = param({1.0, 2.0}, DType::F32), b = param({3.0}, DType::F32);
   set_grad(a, {5.0, 6.0});
   const void* storage = a.grad().raw_data();
   SGD opt({{"a", a}, {"b", b}}, {.lr = 0.1});
-  opt.zero_grad();
+  opt.zero_grad(/*set_to_none=*/false);
   EXPECT_EQ(a.grad().to_vector(), (std::vector<double>{0.0, 0.0}));
   EXPECT_EQ(a.grad().raw_data(), storage);
   EXPECT_FALSE(b.grad().defined());

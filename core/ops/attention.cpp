@@ -305,16 +305,6 @@ void with_head_dim(const Dims& d, F&& f) {
     f(std::integral_constant<int, 0>{});
 }
 
-// grad_buffer(t) without the zero fill when the buffer does not exist yet: then `fresh` is set and the
-// caller must write every element instead of adding. Saves a serial memset of each activation gradient.
-Tensor grad_target(const Tensor& t, bool& fresh) {
-  fresh = !t.impl()->grad;
-  if (!fresh) return grad_buffer(t);
-  Tensor g = Tensor::empty(t.shape(), t.dtype());
-  Tensor(t).set_grad(g);
-  return g;
-}
-
 // key_padding_mask (B,Tk) of any dtype and layout -> B·Tk flags, 1 = padded key.
 std::vector<uint8_t> padding_flags(const Tensor& mask) {
   const int64_t B = mask.size(0), Tk = mask.size(1), s0 = mask.strides()[0], s1 = mask.strides()[1];
@@ -382,6 +372,11 @@ void forward_pair(const Dims& dm, Rows<T> q, Rows<T> k, Rows<T> v, const uint8_t
 
 // ------------------------------------------------------------------------------------------- backward
 
+// Row strides (in elements) of the output gradient g and of the dq, dk, dv rows a pair writes.
+struct GradStrides {
+  int64_t g, dq, dk, dv;
+};
+
 // One pair, with g = dL/dout (Tq,Dv) contiguous and P (Tq,Tkp) from the forward:
 //   dv += Pᵀ g
 //   dS = scale · P ∘ (g vᵀ - rowsum(P ∘ g vᵀ))
@@ -390,7 +385,7 @@ void forward_pair(const Dims& dm, Rows<T> q, Rows<T> k, Rows<T> v, const uint8_t
 // are monotone (limit(i) grows with i, first_query(j) with j), so a block of rows uses its last/first row's.
 template <class T, int kD>
 void backward_pair(const Dims& dm, Rows<T> q, Rows<T> k, Rows<T> v, const T* P, const T* g, T* dq, T* dk,
-                   T* dv, T* scratch, const Scratch& sl) {
+                   T* dv, T* scratch, const Scratch& sl, const GradStrides& rs) {
   const T scale = T(dm.scale);
   const int64_t Tq = dm.Tq, Tk = dm.Tk, Tkp = dm.Tkp(), Dh = dm.Dh, Dv = dm.Dv;
   auto queries_of = [&](int64_t j0, int) { return std::pair<int64_t, int64_t>(dm.first_query(j0), Tq); };
@@ -398,11 +393,11 @@ void backward_pair(const Dims& dm, Rows<T> q, Rows<T> k, Rows<T> v, const T* P, 
   if (dv)
     combine_rows<T, kD, false>(
         Tk, Dv, queries_of, [&](int64_t j, int64_t i) { return P[i * Tkp + j]; },
-        [&](int64_t i) { return g + i * Dv; }, [&](int64_t j) { return dv + j * Dv; });
+        [&](int64_t i) { return g + i * rs.g; }, [&](int64_t j) { return dv + j * rs.dv; });
   if (!dq && !dk) return;
   T *vt = scratch + sl.bt, *dS = scratch + sl.s;
   transpose_rows<T, kD>(v, Tk, Dv, Tkp, vt);
-  rows_times_transposed<T>(Tq, kD > 0 ? kD : Dv, Tkp, g, Dv, vt, dS);  // dP = g vᵀ
+  rows_times_transposed<T>(Tq, kD > 0 ? kD : Dv, Tkp, g, rs.g, vt, dS);  // dP = g vᵀ
   for (int64_t i = 0; i < Tq; ++i) {
     const T* pr = P + i * Tkp;
     T* ds = dS + i * Tkp;
@@ -418,11 +413,11 @@ void backward_pair(const Dims& dm, Rows<T> q, Rows<T> k, Rows<T> v, const T* P, 
   if (dq)
     combine_rows<T, kD, false>(
         Tq, Dh, keys_of, [&](int64_t i, int64_t j) { return dS[i * Tkp + j]; },
-        [&](int64_t j) { return k[j]; }, [&](int64_t i) { return dq + i * Dh; });
+        [&](int64_t j) { return k[j]; }, [&](int64_t i) { return dq + i * rs.dq; });
   if (dk)
     combine_rows<T, kD, false>(
         Tk, Dh, queries_of, [&](int64_t j, int64_t i) { return dS[i * Tkp + j]; },
-        [&](int64_t i) { return q[i]; }, [&](int64_t j) { return dk + j * Dh; });
+        [&](int64_t i) { return q[i]; }, [&](int64_t j) { return dk + j * rs.dk; });
 }
 
 struct AttentionNode : Node {
@@ -467,12 +462,47 @@ struct AttentionNode : Node {
           if (fresh_q) std::fill(dq, dq + dm.Tq * dm.Dh, T(0));
           if (fresh_k) std::fill(dk, dk + dm.Tk * dm.Dh, T(0));
           backward_pair<T, kD>(dm, qr, kr, vr, pp + pair * dm.Tq * dm.Tkp(), gp + pair * dm.Tq * dm.Dv, dq,
-                               dk, dv, scratch, sl);
+                               dk, dv, scratch, sl, {dm.Dv, dm.Dh, dm.Dh, dm.Dv});
         });
       });
     });
   }
 };
+
+// Runs the forward over every (b,h) pair. Returns the (B,H,Tq,Dv) output whose storage is (B,Tq,H,Dv)
+// contiguous; when `P` is non-null it receives the probabilities the backward needs.
+Tensor attention_forward(const Tensor& q, const Tensor& k, const Tensor& v, const Dims& dm,
+                         const std::vector<uint8_t>& flags, Tensor* P_out) {
+  const bool save = P_out != nullptr;
+
+  // Output storage (B,Tq,H,Dv) contiguous, exposed as (B,H,Tq,Dv).
+  Tensor storage = Tensor::empty({dm.B, dm.Tq, dm.H, dm.Dv}, q.dtype());
+  Tensor out = make_view(storage, {dm.B, dm.H, dm.Tq, dm.Dv}, {dm.Tq * dm.H * dm.Dv, dm.Dv, dm.H * dm.Dv, 1},
+                         storage.offset());
+  Tensor P = save ? Tensor::empty({dm.B, dm.H, dm.Tq, dm.Tkp()}, q.dtype()) : Tensor();
+  const Scratch sl(dm);
+  WM_DISPATCH(q.dtype(), T, {
+    const Operand<T> oq(q), ok(k), ov(v);
+    T* op_out = storage.data<T>();
+    T* pp = save ? P.data<T>() : nullptr;
+    const uint8_t* fp = flags.empty() ? nullptr : flags.data();
+    const int64_t work = dm.pairs() * dm.Tq * dm.Tk * (dm.Dh + dm.Dv) * 2;
+    with_head_dim(dm, [&](auto kd) {
+      constexpr int kD = decltype(kd)::value;
+      for_pairs<T>(dm, sl.total, work, [&](int64_t pair, T* scratch) {
+        const int64_t b = pair / dm.H, h = pair % dm.H;
+        Rows<T> qr = rows_of(oq, b, h, dm.Tq, dm.Dh, scratch + sl.q);
+        Rows<T> kr = rows_of(ok, b, h, dm.Tk, dm.Dh, scratch + sl.k);
+        Rows<T> vr = rows_of(ov, b, h, dm.Tk, dm.Dv, scratch + sl.v);
+        T* prob = pp ? pp + pair * dm.Tq * dm.Tkp() : scratch + sl.p;
+        forward_pair<T, kD>(dm, qr, kr, vr, fp ? fp + b * dm.Tk : nullptr, prob,
+                            op_out + (b * dm.Tq * dm.H + h) * dm.Dv, dm.H * dm.Dv, scratch, sl);
+      });
+    });
+  });
+  if (save) *P_out = P;
+  return out;
+}
 
 }  // namespace
 
@@ -502,35 +532,90 @@ Tensor scaled_dot_product_attention(const Tensor& q, const Tensor& k, const Tens
                                   ") for q " + q.shape().str() + ", k " + k.shape().str());
     flags = padding_flags(key_padding_mask);
   }
-  const bool save = needs_history({&q, &k, &v});
-
-  // Output storage (B,Tq,H,Dv) contiguous, exposed as (B,H,Tq,Dv).
-  Tensor storage = Tensor::empty({dm.B, dm.Tq, dm.H, dm.Dv}, q.dtype());
-  Tensor out = make_view(storage, {dm.B, dm.H, dm.Tq, dm.Dv}, {dm.Tq * dm.H * dm.Dv, dm.Dv, dm.H * dm.Dv, 1},
-                         storage.offset());
-  Tensor P = save ? Tensor::empty({dm.B, dm.H, dm.Tq, dm.Tkp()}, q.dtype()) : Tensor();
-  const Scratch sl(dm);
-  WM_DISPATCH(q.dtype(), T, {
-    const Operand<T> oq(q), ok(k), ov(v);
-    T* op_out = storage.data<T>();
-    T* pp = save ? P.data<T>() : nullptr;
-    const uint8_t* fp = flags.empty() ? nullptr : flags.data();
-    const int64_t work = dm.pairs() * dm.Tq * dm.Tk * (dm.Dh + dm.Dv) * 2;
-    with_head_dim(dm, [&](auto kd) {
-      constexpr int kD = decltype(kd)::value;
-      for_pairs<T>(dm, sl.total, work, [&](int64_t pair, T* scratch) {
-        const int64_t b = pair / dm.H, h = pair % dm.H;
-        Rows<T> qr = rows_of(oq, b, h, dm.Tq, dm.Dh, scratch + sl.q);
-        Rows<T> kr = rows_of(ok, b, h, dm.Tk, dm.Dh, scratch + sl.k);
-        Rows<T> vr = rows_of(ov, b, h, dm.Tk, dm.Dv, scratch + sl.v);
-        T* prob = pp ? pp + pair * dm.Tq * dm.Tkp() : scratch + sl.p;
-        forward_pair<T, kD>(dm, qr, kr, vr, fp ? fp + b * dm.Tk : nullptr, prob,
-                            op_out + (b * dm.Tq * dm.H + h) * dm.Dv, dm.H * dm.Dv, scratch, sl);
-      });
-    });
-  });
+  Tensor P;
+  Tensor out = attention_forward(q, k, v, dm, flags, needs_history({&q, &k, &v}) ? &P : nullptr);
   if (auto* node = record<AttentionNode>(out, {q, k, v}, dm)) node->P = P;
   return out;
+}
+
+}  // namespace wm
+
+namespace wm {
+
+namespace {
+
+// Backward of self_attention_qkv: each (b,h) pair writes its dq, dk, dv rows straight into the gradient of
+// the fused projection (B,T,3·D), so the head split costs no copies in either direction.
+struct SelfAttentionQKVNode : Node {
+  Dims dims;
+  Tensor P, qkv;  // probabilities and the contiguous projection the forward read
+  explicit SelfAttentionQKVNode(const Dims& d) : dims(d) {}
+  const char* name() const override { return "self_attention_qkv"; }
+  void backward(const Tensor& g) override {
+    const Tensor& in = inputs[0];
+    if (!in.requires_grad()) return;
+    const Dims& dm = dims;
+    const Scratch sl(dm);
+    const int64_t D = dm.H * dm.Dh, row = 3 * D;
+    WM_DISPATCH(g.dtype(), T, {
+      const Shape st{dm.Tq * row, dm.Dh, row, 1};
+      const Shape shape{dm.B, dm.H, dm.Tq, dm.Dh};
+      const Operand<T> oq(make_view(qkv, shape, st, qkv.offset())),
+          ok(make_view(qkv, shape, st, qkv.offset() + D)),
+          ov(make_view(qkv, shape, st, qkv.offset() + 2 * D));
+      bool fresh;
+      T* dp = grad_target(in, fresh).data<T>();
+      const T *gp = g.data<T>(), *pp = P.data<T>();
+      const int64_t work = dm.pairs() * dm.Tq * dm.Tk * 4 * dm.Dh * 2;
+      with_head_dim(dm, [&](auto kd) {
+        constexpr int kD = decltype(kd)::value;
+        for_pairs<T>(dm, sl.total, work, [&](int64_t pair, T* scratch) {
+          const int64_t b = pair / dm.H, h = pair % dm.H;
+          Rows<T> qr = rows_of(oq, b, h, dm.Tq, dm.Dh, scratch + sl.q);
+          Rows<T> kr = rows_of(ok, b, h, dm.Tk, dm.Dh, scratch + sl.k);
+          Rows<T> vr = rows_of(ov, b, h, dm.Tk, dm.Dv, scratch + sl.v);
+          T* dq = dp + b * dm.Tq * row + h * dm.Dh;
+          if (fresh)  // this pair's slices of a new buffer; pairs cover it exactly once
+            for (int64_t t = 0; t < dm.Tq; ++t)
+              for (int s = 0; s < 3; ++s) std::fill(dq + t * row + s * D, dq + t * row + s * D + dm.Dh, T(0));
+          backward_pair<T, kD>(dm, qr, kr, vr, pp + pair * dm.Tq * dm.Tkp(), gp + b * dm.Tq * D + h * dm.Dh,
+                               dq, dq + D, dq + 2 * D, scratch, sl, {D, row, row, row});
+        });
+      });
+    });
+  }
+};
+
+}  // namespace
+
+Tensor self_attention_qkv(const Tensor& qkv_in, int heads, bool causal, const Tensor& key_padding_mask) {
+  const char* op = "self_attention_qkv";
+  if (qkv_in.dim() != 3 || heads <= 0 || qkv_in.size(2) % (3 * heads) != 0)
+    throw std::invalid_argument(std::string(op) + ": expected (B,T,3·heads·Dh) with heads " +
+                                std::to_string(heads) + ", got " + qkv_in.shape().str());
+  const int64_t B = qkv_in.size(0), Tn = qkv_in.size(1), C = qkv_in.size(2), D = C / 3, Dh = D / heads;
+  Tensor qkv;
+  {
+    NoGradGuard ng;
+    qkv = qkv_in.contiguous();
+  }
+  const Shape st{Tn * C, Dh, C, 1}, shape{B, heads, Tn, Dh};
+  Tensor q = make_view(qkv, shape, st, qkv.offset()), k = make_view(qkv, shape, st, qkv.offset() + D),
+         v = make_view(qkv, shape, st, qkv.offset() + 2 * D);
+  Dims dm{B, heads, Tn, Tn, Dh, Dh, causal, 1.0 / std::sqrt(double(std::max<int64_t>(Dh, 1)))};
+  std::vector<uint8_t> flags;
+  if (key_padding_mask.defined()) {
+    if (key_padding_mask.dim() != 2 || key_padding_mask.size(0) != B || key_padding_mask.size(1) != Tn)
+      throw std::invalid_argument(std::string(op) + ": key_padding_mask " + key_padding_mask.shape().str() +
+                                  " must be (B,T) for qkv " + qkv_in.shape().str());
+    flags = padding_flags(key_padding_mask);
+  }
+  Tensor P;
+  Tensor out = attention_forward(q, k, v, dm, flags, needs_history({&qkv_in}) ? &P : nullptr);
+  // out is (B,H,T,Dh) over (B,T,H,Dh) storage: merging the heads is a view.
+  Tensor y = make_view(out, {B, Tn, D}, {Tn * D, D, 1}, out.offset());
+  if (auto* node = record<SelfAttentionQKVNode>(y, {qkv_in}, dm)) node->P = P, node->qkv = qkv;
+  return y;
 }
 
 }  // namespace wm

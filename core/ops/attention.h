@@ -16,4 +16,11 @@ namespace wm {
 Tensor scaled_dot_product_attention(const Tensor& q, const Tensor& k, const Tensor& v, bool causal = false,
                                     const Tensor& key_padding_mask = Tensor(), double scale = -1.0);
 
+// Multi-head self-attention on a fused projection: qkv (B,T,3·D) holds q | k | v, each D = heads·Dh wide with
+// head h in columns [h·Dh, (h+1)·Dh) -> (B,T,D) with the heads merged. The same as splitting qkv into
+// (B,H,T,Dh) views and calling scaled_dot_product_attention, without materializing the split or the merge
+// in either direction (its backward writes dq, dk, dv straight into qkv's gradient).
+Tensor self_attention_qkv(const Tensor& qkv, int heads, bool causal = false,
+                          const Tensor& key_padding_mask = Tensor());
+
 }  // namespace wm

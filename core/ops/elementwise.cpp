@@ -201,14 +201,20 @@ struct UnaryNode : Node {
   void backward(const Tensor& g) override {
     const Tensor& in = inputs[0];
     if (!in.requires_grad()) return;
-    Tensor gin = grad_buffer(in);
+    bool fresh;
+    Tensor gin = grad_target(in, fresh);
     WM_DISPATCH(g.dtype(), T, {
       const T *xp = x.data<T>(), *yp = y.data<T>(), *gp = g.data<T>();
       T* dp = gin.data<T>();
       int64_t n = g.numel();
       parallel_for(n, 8 * n, [&](int64_t b, int64_t e) {
-        WM_SIMD
-        for (int64_t i = b; i < e; ++i) dp[i] += gp[i] * fn.template df<T>(xp[i], yp[i]);
+        if (fresh) {
+          WM_SIMD
+          for (int64_t i = b; i < e; ++i) dp[i] = gp[i] * fn.template df<T>(xp[i], yp[i]);
+        } else {
+          WM_SIMD
+          for (int64_t i = b; i < e; ++i) dp[i] += gp[i] * fn.template df<T>(xp[i], yp[i]);
+        }
       });
     });
   }
@@ -333,18 +339,26 @@ struct MinF {
 template <class T, class P>
 void accumulate_partial(const Tensor& operand, const Tensor& a, const Tensor& b, const Tensor& y,
                         const Tensor& g, P partial) {
-  Tensor dst = grad_buffer(operand);
   const Shape& out = g.shape();
   const T *ap = a.data<T>(), *bp = b.data<T>(), *yp = y.data<T>(), *gp = g.data<T>();
-  T* dp = dst.data<T>();
-  if (a.shape() == out && b.shape() == out && a.is_contiguous() && b.is_contiguous() && dst.shape() == out) {
+  if (a.shape() == out && b.shape() == out && a.is_contiguous() && b.is_contiguous() &&
+      operand.shape() == out) {
+    bool fresh;
+    T* dp = grad_target(operand, fresh).data<T>();
     int64_t n = g.numel();
     parallel_for(n, 4 * n, [&](int64_t s, int64_t e) {
-      WM_SIMD
-      for (int64_t i = s; i < e; ++i) dp[i] += gp[i] * partial(ap[i], bp[i], yp[i]);
+      if (fresh) {
+        WM_SIMD
+        for (int64_t i = s; i < e; ++i) dp[i] = gp[i] * partial(ap[i], bp[i], yp[i]);
+      } else {
+        WM_SIMD
+        for (int64_t i = s; i < e; ++i) dp[i] += gp[i] * partial(ap[i], bp[i], yp[i]);
+      }
     });
     return;
   }
+  Tensor dst = grad_buffer(operand);
+  T* dp = dst.data<T>();
   Shape dst_st = broadcast_strides(dst.shape(), dst.strides(), out);
   bool reduces = false;
   for (int i = 0; i < out.size(); ++i) reduces |= dst_st[i] == 0 && out[i] > 1;
@@ -362,8 +376,17 @@ struct BinaryNode : Node {
   const char* name() const override { return F::name; }
   void backward(const Tensor& g) override {
     const Tensor &a = inputs[0], &b = inputs[1];
+    bool a_done = false;
+    if constexpr (std::is_same_v<F, AddF> || std::is_same_v<F, SubF>) {
+      // ∂y/∂a = 1 and a has no gradient yet (a residual branch): a's gradient IS g, so share the buffer
+      // instead of copying it. The engine drops the output's reference right after this node.
+      if (a.requires_grad() && !a.impl()->grad && a.shape() == g.shape()) {
+        a.impl()->grad = g.impl_ptr();
+        a_done = true;
+      }
+    }
     WM_DISPATCH(g.dtype(), T, {
-      if (a.requires_grad())
+      if (a.requires_grad() && !a_done)
         accumulate_partial<T>(a, a, b, y, g, [](T av, T bv, T yv) { return F::template da<T>(av, bv, yv); });
       if (b.requires_grad())
         accumulate_partial<T>(b, a, b, y, g, [](T av, T bv, T yv) { return F::template db<T>(av, bv, yv); });

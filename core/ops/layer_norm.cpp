@@ -122,16 +122,6 @@ inline void with_flags(F&& f, bool first, Rest... rest) {
     with_flags([&](auto... c) { f(std::false_type{}, c...); }, rest...);
 }
 
-// grad_buffer(t) without the zero fill when the buffer does not exist yet: then `fresh` is set and the
-// caller must write every element instead of adding. Saves a serial memset of each activation gradient.
-Tensor grad_target(const Tensor& t, bool& fresh) {
-  fresh = !t.impl()->grad;
-  if (!fresh) return grad_buffer(t);
-  Tensor g = Tensor::empty(t.shape(), t.dtype());
-  Tensor(t).set_grad(g);
-  return g;
-}
-
 // Rows per chunk of the weight/bias gradient reduction. Depends only on the row count, so the partial sums
 // (and their fixed-order combination) are the same for every thread count.
 int64_t rows_per_chunk(int64_t rows) { return std::max<int64_t>(16, (rows + 63) / 64); }

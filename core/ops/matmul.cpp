@@ -67,17 +67,19 @@ struct MatmulNode : Node {
     WM_DISPATCH(g.dtype(), T, {
       if (a.requires_grad()) {
         // dA (M,K) += dC (M,N) · Bᵀ (N,K)
-        Tensor ga = grad_buffer(a);
+        bool fresh;
+        Tensor ga = grad_target(a, fresh);
         MatLayout lga{K, 1, M * K};
         batched_product<T>(batch, M, K, N, g.data<T>(), lg, b.data<T>(), {lb.cs, lb.rs, lb.batch_stride},
-                           T(1), ga.data<T>(), lga);
+                           fresh ? T(0) : T(1), ga.data<T>(), lga);
       }
       if (b.requires_grad()) {
         // dB (K,N) += Aᵀ (K,M) · dC (M,N)
-        Tensor gb = grad_buffer(b);
+        bool fresh;
+        Tensor gb = grad_target(b, fresh);
         MatLayout lgb{N, 1, K * N};
         batched_product<T>(batch, K, N, M, a.data<T>(), {la.cs, la.rs, la.batch_stride}, g.data<T>(), lg,
-                           T(1), gb.data<T>(), lgb);
+                           fresh ? T(0) : T(1), gb.data<T>(), lgb);
       }
     });
   }
@@ -132,20 +134,24 @@ struct LinearNode : Node {
       const T* gp = g.data<T>();  // g (rows, out)
       if (x.requires_grad()) {
         // dx (rows,in) += g (rows,out) · w (out,in)
-        Tensor gx = grad_buffer(x);
+        bool fresh;
+        Tensor gx = grad_target(x, fresh);
         gemm::gemm<T>(rows, in_f, out_f, T(1), gp, out_f, 1, w.data<T>(), w.strides()[0], w.strides()[1],
-                      T(1), gx.data<T>(), in_f, 1);
+                      fresh ? T(0) : T(1), gx.data<T>(), in_f, 1);
       }
       if (w.requires_grad()) {
         // dw (out,in) += gᵀ (out,rows) · x (rows,in); x was made row-contiguous in forward
-        Tensor gw = grad_buffer(w);
-        gemm::gemm<T>(out_f, in_f, rows, T(1), gp, 1, out_f, x.data<T>(), in_f, 1, T(1), gw.data<T>(), in_f,
-                      1);
+        bool fresh;
+        Tensor gw = grad_target(w, fresh);
+        gemm::gemm<T>(out_f, in_f, rows, T(1), gp, 1, out_f, x.data<T>(), in_f, 1, fresh ? T(0) : T(1),
+                      gw.data<T>(), in_f, 1);
       }
       if (bias.defined() && bias.requires_grad()) {
         // db (out) += column sums of g; threads own disjoint column ranges, rows summed in order.
-        T* db = grad_buffer(bias).data<T>();
+        bool fresh;
+        T* db = grad_target(bias, fresh).data<T>();
         parallel_for(out_f, rows * out_f, [&](int64_t c0, int64_t c1) {
+          if (fresh) std::fill(db + c0, db + c1, T(0));
           for (int64_t r = 0; r < rows; ++r) {
             const T* row = gp + r * out_f;
             WM_SIMD
