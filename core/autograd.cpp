@@ -1,6 +1,5 @@
 #include "core/autograd.h"
 
-#include <cstdlib>
 #include <stdexcept>
 #include <unordered_set>
 
@@ -38,11 +37,6 @@ Tensor grad_buffer(const Tensor& t) {
 
 Tensor grad_target(const Tensor& t, bool& fresh) {
   TensorImpl* impl = t.impl();
-  static bool off = getenv("WM_NOFRESH");
-  if (off) {
-    fresh = false;
-    return grad_buffer(t);
-  }
   fresh = !impl->grad;
   if (fresh) impl->grad = Tensor::empty(impl->shape, impl->dtype).impl_ptr();
   return Tensor(impl->grad);
