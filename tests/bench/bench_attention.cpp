@@ -6,6 +6,7 @@
 #include <chrono>
 #include <cstdio>
 #include <functional>
+#include <string>
 #include <vector>
 
 #include "core/autograd.h"
@@ -47,7 +48,19 @@ void row(const char* what, const char* shape, const std::function<void()>& fn) {
 
 }  // namespace
 
-int main() {
+int main(int argc, char** argv) {
+  for (int i = 1; i < argc; ++i) {
+    std::string a = argv[i];
+    if (a == "--help" || a == "-h") {
+      std::printf(
+          "usage: bench_attention\n"
+          "Times float32 layer_norm on (704,256) and attention at B=64, H=8, T=11, Dh=32 (forward, and\n"
+          "forward + backward), median (min) of 50 after warm-up, on 1 thread and on all threads.\n");
+      return 0;
+    }
+    std::fprintf(stderr, "bench_attention: unknown argument '%s' (see --help)\n", a.c_str());
+    return 2;
+  }
   Rng rng(1);
   std::printf("| op (float32) | shape | 1 thread: median (min) µs | %d threads: median (min) µs |\n",
               kAllThreads);
