@@ -35,6 +35,7 @@ include_directories(${CMAKE_CURRENT_SOURCE_DIR})
 
 add_subdirectory(core)
 add_subdirectory(nn)
+add_subdirectory(deploy)
 
 if(WMVS_BUILD_TESTS OR WMVS_BUILD_BENCHMARKS)
   enable_testing()

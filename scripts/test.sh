@@ -7,7 +7,7 @@ set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 cd "$root"
 
-packages=(g++ cmake make libeigen3-dev nlohmann-json3-dev libgtest-dev libgmock-dev
+packages=(g++ cmake make libeigen3-dev nlohmann-json3-dev libgtest-dev libgmock-dev libopencv-dev
   python3 python3-numpy python3-torch)
 missing=()
 for p in "${packages[@]}"; do
