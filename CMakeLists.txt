@@ -1,5 +1,5 @@
 cmake_minimum_required(VERSION 3.25)
-project(wmvs LANGUAGES CXX VERSION 0.1.0)
+project(wmvs LANGUAGES C CXX VERSION 0.1.0)
 
 set(CMAKE_CXX_STANDARD 20)
 set(CMAKE_CXX_STANDARD_REQUIRED ON)
@@ -36,6 +36,8 @@ include_directories(${CMAKE_CURRENT_SOURCE_DIR})
 add_subdirectory(core)
 add_subdirectory(nn)
 add_subdirectory(deploy)
+add_subdirectory(data)
+add_subdirectory(train)
 
 if(WMVS_BUILD_TESTS OR WMVS_BUILD_BENCHMARKS)
   enable_testing()

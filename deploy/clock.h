@@ -34,6 +34,9 @@ class SimClock : public Clock {
   void sleep_until(double t) override {
     if (t > t_) t_ = t;
   }
+  // Restarts simulated time (e.g. at each data-collection trajectory, so every trajectory sees the
+  // same time values and its floating-point results do not depend on what ran before).
+  void reset(double t = 0) { t_ = t; }
 
  private:
   double t_;

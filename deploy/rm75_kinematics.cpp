@@ -1,5 +1,6 @@
 #include "deploy/rm75_kinematics.h"
 
+#include <algorithm>
 #include <cmath>
 
 namespace wm::deploy {
@@ -55,6 +56,30 @@ Eigen::Matrix<double, 6, kJoints> RM75Kinematics::jacobian(const JointVector& q)
     J.block<3, 1>(3, i) = z;
   }
   return J;
+}
+
+std::optional<JointVector> RM75Kinematics::inverse(const Pose& target, const JointVector& seed,
+                                                   const JointLimits& limits, int iterations) const {
+  JointVector q = seed;
+  for (int it = 0; it < iterations; ++it) {
+    Pose cur = tool(q);
+    Eigen::Matrix<double, 6, 1> err;
+    err.head<3>() = target.translation() - cur.translation();
+    Eigen::AngleAxisd rot(target.linear() * cur.linear().transpose());
+    err.tail<3>() = rot.axis() * rot.angle();
+    if (err.head<3>().norm() < 1e-4 && rot.angle() < 1e-2 * kDeg) return q;
+    auto J = jacobian(q);
+    // dq = Jᵀ (J Jᵀ + λ² I)⁻¹ e, with the step capped so the linearization stays valid.
+    // Damping fades with the error: robust far from the target, Gauss-Newton fast near it.
+    const double lambda = 0.05 * std::min(1.0, err.norm() / 0.05) + 1e-6;
+    Eigen::Matrix<double, 6, 6> A =
+        J * J.transpose() + lambda * lambda * Eigen::Matrix<double, 6, 6>::Identity();
+    Eigen::Matrix<double, kJoints, 1> dq = J.transpose() * A.ldlt().solve(err);
+    double n = dq.norm();
+    if (n > 0.2) dq *= 0.2 / n;
+    for (int i = 0; i < kJoints; ++i) q[i] = std::clamp(q[i] + dq[i], limits.lower[i], limits.upper[i]);
+  }
+  return std::nullopt;
 }
 
 bool within_limits(const JointVector& q, const JointLimits& limits, double margin) {

@@ -4,6 +4,7 @@
 //   alpha = 0, -90, 90, -90, 90, -90, 90 (deg), d = 240.5, 0, 256, 0, 210, 0, 144 (mm).
 // Frame 7 is the flange; the tool frame (end-effector mount + board) is a fixed offset from it.
 #include <array>
+#include <optional>
 #include <vector>
 
 #include "deploy/types.h"
@@ -31,6 +32,10 @@ class RM75Kinematics {
   // the base frame: [v; ω] = J · q̇.
   Eigen::Matrix<double, 6, kJoints> jacobian(const JointVector& q) const;
   const Pose& flange_T_tool() const { return flange_T_tool_; }
+  // Damped least-squares inverse kinematics of the tool frame from `seed`, kept inside `limits`. Returns
+  // nullopt when it does not reach 0.1 mm / 0.01° within `iterations`.
+  std::optional<JointVector> inverse(const Pose& base_T_tool, const JointVector& seed,
+                                     const JointLimits& limits, int iterations = 200) const;
 
  private:
   Pose flange_T_tool_;

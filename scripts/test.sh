@@ -8,7 +8,7 @@ root=$(cd "$(dirname "$0")/.." && pwd)
 cd "$root"
 
 packages=(g++ cmake make libeigen3-dev nlohmann-json3-dev libgtest-dev libgmock-dev libopencv-dev
-  python3 python3-numpy python3-torch)
+  python3 python3-numpy python3-torch python3-h5py libhdf5-dev)
 missing=()
 for p in "${packages[@]}"; do
   dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")

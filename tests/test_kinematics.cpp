@@ -113,3 +113,21 @@ TEST(SimRobot, RejectsBadInput) {
   c.tau = 0;
   EXPECT_THROW(SimRobot(c, clock, JointVector{}), std::invalid_argument);
 }
+
+TEST(RM75, InverseKinematicsRoundTrip) {
+  Pose mount = Pose::Identity();
+  mount.translate(Eigen::Vector3d(0, 0, 0.06));
+  RM75Kinematics k(mount);
+  JointLimits l = rm75_limits();
+  for (uint64_t s = 10; s < 15; ++s) {
+    JointVector q = sample_q(s);
+    Pose target = k.tool(q);
+    JointVector seed = q;
+    for (double& v : seed) v += 0.2;
+    auto sol = k.inverse(target, seed, l);
+    ASSERT_TRUE(sol.has_value()) << "seed " << s;
+    Pose got = k.tool(*sol);
+    EXPECT_LT((got.translation() - target.translation()).norm(), 1e-4);
+    EXPECT_LT(Eigen::AngleAxisd(got.linear() * target.linear().transpose()).angle(), 1e-3);
+  }
+}
