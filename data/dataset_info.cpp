@@ -117,7 +117,9 @@ std::string dataset_summary(const RawDatasetReader& reader) {
       << " | 19–61 |\n";
     if (c.n < size_t(with_gt))
       o << "\n"
-        << (with_gt - int64_t(c.n)) << " trajectories have an endpoint tag out of view (NaN corners).\n";
+        << (with_gt - int64_t(c.n))
+        << (with_gt - int64_t(c.n) == 1 ? " trajectory has" : " trajectories have")
+        << " an endpoint tag out of view (NaN ground-truth corners); the corner RMSE row leaves them out.\n";
   }
   return o.str();
 }
