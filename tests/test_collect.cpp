@@ -207,6 +207,14 @@ TEST(Collect, CtrlCLeavesAValidFileThatResumes) {
   auto resumed = data::RawDatasetReader::open(interrupted);
   ASSERT_EQ(resumed->size(), straight->size());
   for (int64_t i = 0; i < straight->size(); ++i) expect_same_trajectory(straight->read(i), resumed->read(i));
+  resumed.reset();
+  msg = run_cli("data info " + interrupted, &code);
+  EXPECT_EQ(code, 0) << msg;
+  EXPECT_NE(msg.find("| trajectories | 12 (planned 12) |"), std::string::npos) << msg;
+  EXPECT_NE(msg.find("paper test range"), std::string::npos) << msg;
+  msg = run_cli("data info /nonexistent.h5", &code);
+  EXPECT_NE(code, 0);
+  EXPECT_NE(msg.find("/nonexistent.h5"), std::string::npos) << msg;
   fs::remove(out);
   fs::remove(interrupted);
 }

@@ -232,9 +232,14 @@ data::TrajectoryRecord collect_trajectory(const CollectConfig& cfg, deploy::SimR
     double t = k * tick;
     clock.sleep_until(t_start + t);
     if (k % ticks_per_frame == 0) {
-      deploy::RobotState st = robot.read_state();
-      deploy::RenderOutput r = rig.renderer().render(rig.scene_at(st.q, clock.now()), rng.next_u64());
-      rec.frames.push_back(r.rgb);
+      // What a real rig logs comes through the Robot and Camera interfaces; the ground truth of the
+      // same frame comes from the simulator's evaluation-only accessor into its own group.
+      deploy::RobotState st = rig.robot().read_state();
+      rig.set_noise_seed(rng.next_u64());
+      deploy::Frame frame;
+      rig.camera().grab(frame);
+      const deploy::RenderOutput& r = rig.last_ground_truth();
+      rec.frames.push_back(frame.rgb);
       rec.t.push_back(t);
       rec.dt.push_back(rec.t.size() == 1 ? 1.0 / cfg.frame_rate : t - rec.t[rec.t.size() - 2]);
       rec.q.push_back(st.q);
@@ -245,7 +250,7 @@ data::TrajectoryRecord collect_trajectory(const CollectConfig& cfg, deploy::SimR
     }
     JointVector target = ref.at(t + tick);
     for (int i = 0; i < kJoints; ++i) target[i] = std::clamp(target[i], lim.lower[i], lim.upper[i]);
-    robot.send_joint_targets(target);
+    rig.robot().send_joint_targets(target);
   }
   rec.ground_truth = std::move(gt);
   return rec;

@@ -72,8 +72,8 @@ RenderOutput SimRig::render_now(uint64_t frame_seed) const {
 }
 
 bool SimRig::RigCamera::grab(Frame& out) {
-  RenderOutput r = rig->render_now(seed++);
-  out.rgb = r.rgb;
+  last = rig->render_now(seed++);
+  out.rgb = last.rgb;
   out.stamp = rig->clock_.now();
   return true;
 }

@@ -41,11 +41,15 @@ class SimRig {
   SceneState scene_at(const JointVector& q, double t) const;
   // Seed for the next frame's sensor noise; the camera advances it on every grab.
   void set_noise_seed(uint64_t seed) { camera_.seed = seed; }
+  // Ground truth of the frame the camera delivered last (tag corners, mask, depth). Evaluation and
+  // logging only: it never reaches a model input or the controller, which see Camera::grab's RGB.
+  const RenderOutput& last_ground_truth() const { return camera_.last; }
 
  private:
   struct RigCamera : Camera {
     SimRig* rig = nullptr;
     uint64_t seed = 0;
+    RenderOutput last;
     bool grab(Frame& out) override;
     Intrinsics intrinsics() const override;
   };
