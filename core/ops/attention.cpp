@@ -13,6 +13,7 @@
 #endif
 
 #include <algorithm>
+#include <array>
 #include <cmath>
 #include <limits>
 #include <stdexcept>
@@ -128,6 +129,14 @@ Rows<T> rows_of(const Operand<T>& op, int64_t b, int64_t h, int64_t n, int64_t D
   for (int64_t i = 0; i < n; ++i)
     for (int64_t d = 0; d < D; ++d) scratch[i * D + d] = base[i * op.st + d * op.sd];
   return {scratch, D};
+}
+
+// The q, k and v rows of pair (b,h), gathered into the pair's scratch when not unit-stride.
+template <class T>
+std::array<Rows<T>, 3> pair_rows(const Dims& dm, const Operand<T>& oq, const Operand<T>& ok,
+                                 const Operand<T>& ov, int64_t b, int64_t h, T* scratch, const Scratch& sl) {
+  return {rows_of(oq, b, h, dm.Tq, dm.Dh, scratch + sl.q), rows_of(ok, b, h, dm.Tk, dm.Dh, scratch + sl.k),
+          rows_of(ov, b, h, dm.Tk, dm.Dv, scratch + sl.v)};
 }
 
 #ifdef __AVX512F__
@@ -452,9 +461,7 @@ struct AttentionNode : Node {
         constexpr int kD = decltype(kd)::value;
         for_pairs<T>(dm, sl.total, work, [&](int64_t pair, T* scratch) {
           const int64_t b = pair / dm.H, h = pair % dm.H;
-          Rows<T> qr = rows_of(oq, b, h, dm.Tq, dm.Dh, scratch + sl.q);
-          Rows<T> kr = rows_of(ok, b, h, dm.Tk, dm.Dh, scratch + sl.k);
-          Rows<T> vr = rows_of(ov, b, h, dm.Tk, dm.Dv, scratch + sl.v);
+          const auto [qr, kr, vr] = pair_rows(dm, oq, ok, ov, b, h, scratch, sl);
           T* dq = dqp ? dqp + pair * dm.Tq * dm.Dh : nullptr;
           T* dk = dkp ? dkp + pair * dm.Tk * dm.Dh : nullptr;
           T* dv = dvp ? dvp + pair * dm.Tk * dm.Dv : nullptr;
@@ -491,9 +498,7 @@ Tensor attention_forward(const Tensor& q, const Tensor& k, const Tensor& v, cons
       constexpr int kD = decltype(kd)::value;
       for_pairs<T>(dm, sl.total, work, [&](int64_t pair, T* scratch) {
         const int64_t b = pair / dm.H, h = pair % dm.H;
-        Rows<T> qr = rows_of(oq, b, h, dm.Tq, dm.Dh, scratch + sl.q);
-        Rows<T> kr = rows_of(ok, b, h, dm.Tk, dm.Dh, scratch + sl.k);
-        Rows<T> vr = rows_of(ov, b, h, dm.Tk, dm.Dv, scratch + sl.v);
+        const auto [qr, kr, vr] = pair_rows(dm, oq, ok, ov, b, h, scratch, sl);
         T* prob = pp ? pp + pair * dm.Tq * dm.Tkp() : scratch + sl.p;
         forward_pair<T, kD>(dm, qr, kr, vr, fp ? fp + b * dm.Tk : nullptr, prob,
                             op_out + (b * dm.Tq * dm.H + h) * dm.Dv, dm.H * dm.Dv, scratch, sl);
@@ -571,9 +576,7 @@ struct SelfAttentionQKVNode : Node {
         constexpr int kD = decltype(kd)::value;
         for_pairs<T>(dm, sl.total, work, [&](int64_t pair, T* scratch) {
           const int64_t b = pair / dm.H, h = pair % dm.H;
-          Rows<T> qr = rows_of(oq, b, h, dm.Tq, dm.Dh, scratch + sl.q);
-          Rows<T> kr = rows_of(ok, b, h, dm.Tk, dm.Dh, scratch + sl.k);
-          Rows<T> vr = rows_of(ov, b, h, dm.Tk, dm.Dv, scratch + sl.v);
+          const auto [qr, kr, vr] = pair_rows(dm, oq, ok, ov, b, h, scratch, sl);
           T* dq = dp + b * dm.Tq * row + h * dm.Dh;
           if (fresh)  // this pair's slices of a new buffer; pairs cover it exactly once
             for (int64_t t = 0; t < dm.Tq; ++t)

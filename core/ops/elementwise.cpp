@@ -17,9 +17,11 @@ constexpr double kInvSqrt2Pi = 0.39894228040143267794;
 
 // ------------------------------------------------------------------------------------------- unary
 
-// Each functor: f(x) and df(x, y) = dy/dx given the input x and the output y.
+// Each functor: f(x) and df(x, y) = dy/dx given the input x and the output y, and which of the two
+// df actually reads (the node saves only those).
 struct NegF {
   static constexpr const char* name = "neg";
+  static constexpr bool kUsesX = false, kUsesY = false;  // what df reads: backward saves only that
   template <class T>
   static T f(T x) {
     return -x;
@@ -31,6 +33,7 @@ struct NegF {
 };
 struct ExpF {
   static constexpr const char* name = "exp";
+  static constexpr bool kUsesX = false, kUsesY = true;  // what df reads: backward saves only that
   template <class T>
   static T f(T x) {
     return simd::exp(x);
@@ -42,6 +45,7 @@ struct ExpF {
 };
 struct LogF {
   static constexpr const char* name = "log";
+  static constexpr bool kUsesX = true, kUsesY = false;  // what df reads: backward saves only that
   template <class T>
   static T f(T x) {
     return std::log(x);
@@ -53,6 +57,7 @@ struct LogF {
 };
 struct SqrtF {
   static constexpr const char* name = "sqrt";
+  static constexpr bool kUsesX = false, kUsesY = true;  // what df reads: backward saves only that
   template <class T>
   static T f(T x) {
     return std::sqrt(x);
@@ -64,6 +69,7 @@ struct SqrtF {
 };
 struct AbsF {
   static constexpr const char* name = "abs";
+  static constexpr bool kUsesX = true, kUsesY = false;  // what df reads: backward saves only that
   template <class T>
   static T f(T x) {
     return std::abs(x);
@@ -75,6 +81,7 @@ struct AbsF {
 };
 struct SquareF {
   static constexpr const char* name = "square";
+  static constexpr bool kUsesX = true, kUsesY = false;  // what df reads: backward saves only that
   template <class T>
   static T f(T x) {
     return x * x;
@@ -86,6 +93,7 @@ struct SquareF {
 };
 struct TanhF {
   static constexpr const char* name = "tanh";
+  static constexpr bool kUsesX = false, kUsesY = true;  // what df reads: backward saves only that
   template <class T>
   static T f(T x) {
     return simd::tanh(x);
@@ -97,6 +105,7 @@ struct TanhF {
 };
 struct SigmoidF {
   static constexpr const char* name = "sigmoid";
+  static constexpr bool kUsesX = false, kUsesY = true;  // what df reads: backward saves only that
   template <class T>
   static T f(T x) {
     return simd::sigmoid(x);
@@ -108,6 +117,7 @@ struct SigmoidF {
 };
 struct ReluF {
   static constexpr const char* name = "relu";
+  static constexpr bool kUsesX = true, kUsesY = false;  // what df reads: backward saves only that
   template <class T>
   static T f(T x) {
     return x > 0 ? x : T(0);
@@ -119,6 +129,7 @@ struct ReluF {
 };
 struct GeluF {
   static constexpr const char* name = "gelu";
+  static constexpr bool kUsesX = true, kUsesY = false;  // what df reads: backward saves only that
   template <class T>
   static T f(T x) {
     return T(0.5) * x * (T(1) + simd::erf(x * T(kInvSqrt2)));
@@ -133,6 +144,7 @@ struct GeluF {
 // Parameterized unary ops carry their constants as members.
 struct PowF {
   static constexpr const char* name = "pow";
+  static constexpr bool kUsesX = true, kUsesY = false;  // what df reads: backward saves only that
   double p;
   template <class T>
   T f(T x) const {
@@ -145,6 +157,7 @@ struct PowF {
 };
 struct ClampF {
   static constexpr const char* name = "clamp";
+  static constexpr bool kUsesX = true, kUsesY = false;  // what df reads: backward saves only that
   double lo, hi;
   template <class T>
   T f(T x) const {
@@ -157,6 +170,7 @@ struct ClampF {
 };
 struct AddScalarF {
   static constexpr const char* name = "add_scalar";
+  static constexpr bool kUsesX = false, kUsesY = false;  // what df reads: backward saves only that
   double s;
   template <class T>
   T f(T x) const {
@@ -169,6 +183,7 @@ struct AddScalarF {
 };
 struct MulScalarF {
   static constexpr const char* name = "mul_scalar";
+  static constexpr bool kUsesX = false, kUsesY = false;  // what df reads: backward saves only that
   double s;
   template <class T>
   T f(T x) const {
@@ -181,6 +196,7 @@ struct MulScalarF {
 };
 struct RDivScalarF {
   static constexpr const char* name = "rdiv_scalar";
+  static constexpr bool kUsesX = true, kUsesY = true;  // what df reads: backward saves only that
   double s;
   template <class T>
   T f(T x) const {
@@ -195,7 +211,7 @@ struct RDivScalarF {
 template <class F>
 struct UnaryNode : Node {
   F fn;
-  Tensor x, y;  // contiguous input and output, both read by df
+  Tensor x, y;  // contiguous input / output, saved only when F's df reads them
   explicit UnaryNode(F f) : fn(f) {}
   const char* name() const override { return F::name; }
   void backward(const Tensor& g) override {
@@ -204,16 +220,20 @@ struct UnaryNode : Node {
     bool fresh;
     Tensor gin = grad_target(in, fresh);
     WM_DISPATCH(g.dtype(), T, {
-      const T *xp = x.data<T>(), *yp = y.data<T>(), *gp = g.data<T>();
+      const T* xp = F::kUsesX ? x.data<T>() : nullptr;
+      const T* yp = F::kUsesY ? y.data<T>() : nullptr;
+      const T* gp = g.data<T>();
       T* dp = gin.data<T>();
       int64_t n = g.numel();
       parallel_for(n, 8 * n, [&](int64_t b, int64_t e) {
         if (fresh) {
           WM_SIMD
-          for (int64_t i = b; i < e; ++i) dp[i] = gp[i] * fn.template df<T>(xp[i], yp[i]);
+          for (int64_t i = b; i < e; ++i)
+            dp[i] = gp[i] * fn.template df<T>(F::kUsesX ? xp[i] : T(0), F::kUsesY ? yp[i] : T(0));
         } else {
           WM_SIMD
-          for (int64_t i = b; i < e; ++i) dp[i] += gp[i] * fn.template df<T>(xp[i], yp[i]);
+          for (int64_t i = b; i < e; ++i)
+            dp[i] += gp[i] * fn.template df<T>(F::kUsesX ? xp[i] : T(0), F::kUsesY ? yp[i] : T(0));
         }
       });
     });
@@ -237,7 +257,10 @@ Tensor unary(const Tensor& x_in, F fn) {
       for (int64_t i = b; i < e; ++i) yp[i] = fn.template f<T>(xp[i]);
     });
   });
-  if (auto* node = record<UnaryNode<F>>(y, {x_in}, fn)) node->x = x, node->y = y.detach();
+  if (auto* node = record<UnaryNode<F>>(y, {x_in}, fn)) {
+    if constexpr (F::kUsesX) node->x = x;
+    if constexpr (F::kUsesY) node->y = y.detach();
+  }
   return y;
 }
 

@@ -66,8 +66,8 @@ SceneState SimRig::scene_at(const JointVector& q, double t) const {
   return s;
 }
 
-RenderOutput SimRig::render_now(uint64_t frame_seed) const {
-  RobotState st = const_cast<SimRobot&>(robot_).read_state();
+RenderOutput SimRig::render_now(uint64_t frame_seed) {
+  RobotState st = robot_.read_state();  // advances the simulated arm to now
   return renderer_.render(scene_at(st.q, clock_.now()), frame_seed);
 }
 

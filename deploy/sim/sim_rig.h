@@ -37,7 +37,7 @@ class SimRig {
   const Renderer& renderer() const { return renderer_; }
 
   // Renders what the camera sees now, with ground truth (evaluation and logging only).
-  RenderOutput render_now(uint64_t frame_seed) const;
+  RenderOutput render_now(uint64_t frame_seed);
   SceneState scene_at(const JointVector& q, double t) const;
   // Seed for the next frame's sensor noise; the camera advances it on every grab.
   void set_noise_seed(uint64_t seed) { camera_.seed = seed; }
