@@ -6,7 +6,14 @@
 #include <new>
 #include <vector>
 
+#include <malloc.h>
+
 namespace wm {
+
+void keep_freed_memory() {
+  mallopt(M_MMAP_THRESHOLD, 512 << 20);
+  mallopt(M_TRIM_THRESHOLD, 1 << 30);
+}
 
 struct CachingAllocator::Impl {
   mutable std::mutex mu;

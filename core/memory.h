@@ -49,4 +49,9 @@ class Storage {
   size_t bytes_;
 };
 
+// Tells glibc to keep freed memory instead of returning large blocks to the OS (mmap threshold and trim
+// threshold raised). Libraries outside the engine (OpenCV, HDF5) allocate per call; on these VMs faulting
+// those pages back in costs more than the work. Command-line tools call it first thing in main().
+void keep_freed_memory();
+
 }  // namespace wm

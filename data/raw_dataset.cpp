@@ -418,6 +418,21 @@ class Reader final : public RawDatasetReader {
     return guard(path_, [&] { return h5::exists(file_.openGroup(traj_path(index)), "ground_truth"); });
   }
 
+  cv::Mat simulator_goal_mask(int64_t index) const override {
+    check_index(index);
+    std::vector<uint8_t> png;
+    {
+      std::lock_guard lock(h5::mutex());
+      png = guard(path_, [&] {
+        H5::Group g = file_.openGroup(traj_path(index));
+        if (!h5::exists(g, "ground_truth")) return std::vector<uint8_t>{};
+        return h5::read_bytes(g.openGroup("ground_truth").openDataSet("goal_mask"));
+      });
+    }
+    if (png.empty()) return {};
+    return decode_mask(png, path_ + ": " + traj_path(index) + "/ground_truth/goal_mask");
+  }
+
   TrajectoryRecord read(int64_t index, bool with_ground_truth) const override {
     ReadOptions o;
     o.ground_truth = with_ground_truth;

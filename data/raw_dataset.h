@@ -97,6 +97,9 @@ class RawDatasetReader {
   virtual int64_t frame_count(int64_t index) const = 0;  // without decoding images
   virtual TrajectoryRecord read(int64_t index, const ReadOptions& options) const = 0;
   virtual bool has_ground_truth(int64_t index) const = 0;
+  // The simulator's rendered target mask of the goal image, and nothing else of the ground truth: what a
+  // segmenter may be handed for the goal image (SPEC §5). Empty when the trajectory has no ground truth.
+  virtual cv::Mat simulator_goal_mask(int64_t index) const = 0;
   virtual const std::string& path() const = 0;
 };
 // A reader serializes its HDF5 calls on one library-wide mutex (the serial HDF5 build is not

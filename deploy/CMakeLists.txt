@@ -1,6 +1,6 @@
 # Robot and camera interfaces, RM75 kinematics, the simulated rig, drivers and (later) the runtime.
-find_package(OpenCV 4 REQUIRED COMPONENTS core imgproc imgcodecs calib3d aruco)
+find_package(OpenCV 4 REQUIRED COMPONENTS core imgproc imgcodecs calib3d video aruco)
 file(GLOB_RECURSE WMVS_DEPLOY_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/*.cpp)
 add_library(wmvs_deploy STATIC ${WMVS_DEPLOY_SOURCES})
 target_include_directories(wmvs_deploy PUBLIC ${OpenCV_INCLUDE_DIRS})
-target_link_libraries(wmvs_deploy PUBLIC wmvs_core ${OpenCV_LIBS} Eigen3::Eigen nlohmann_json::nlohmann_json)
+target_link_libraries(wmvs_deploy PUBLIC wmvs_nn wmvs_core ${OpenCV_LIBS} Eigen3::Eigen nlohmann_json::nlohmann_json)

@@ -1,16 +1,21 @@
-// wmvs: the project's command-line tool. Subcommands: collect, data info, data import.
+// wmvs: the project's command-line tool. Subcommands: collect, data info, data import, label, label eval.
 #include <atomic>
+#include <chrono>
 #include <csignal>
 #include <cstdio>
 #include <cstring>
 #include <filesystem>
+#include <fstream>
 #include <map>
 #include <string>
 #include <vector>
 
+#include "core/memory.h"
 #include "core/progress.h"
 #include "data/dataset_info.h"
 #include "data/importer.h"
+#include "data/label_eval.h"
+#include "data/labeler.h"
 #include "data/raw_dataset.h"
 #include "train/collect.h"
 
@@ -30,6 +35,11 @@ const char* kUsage =
     "      Trajectories, frames, split sizes, lengths and initial displacement vs the paper's ranges.\n"
     "  data import --folder <dir> --out <file>.h5 [--split-seed N]\n"
     "      Import real robot logs from the folder layout documented in data/README.md.\n"
+    "  label --config configs/label/<name>.json --raw <raw>.h5 --out <features>.h5 [--resume]\n"
+    "      Offline labels (SPEC §5): descriptor grids, tracked target masks, servo coordinates,\n"
+    "      validity; channel map and σ fitted on the training split.\n"
+    "  label eval --features <features>.h5 --raw <raw>.h5 [--split all|train|val|test] [--json F]\n"
+    "      Label accuracy against the simulator's ground truth (evaluation only).\n"
     "\n"
     "Every command takes --help.\n";
 
@@ -157,6 +167,105 @@ int cmd_data(int argc, char** argv) {
   return 2;
 }
 
+int cmd_label_eval(int argc, char** argv) {
+  Args a = parse(argc, argv, 3, {}, {"features", "raw", "split", "json"});
+  if (a.help) {
+    std::printf(
+        "usage: wmvs label eval --features <features>.h5 --raw <raw>.h5 [--split all|train|val|test] [--json "
+        "F]\n"
+        "Compares the labels with the simulator's ground truth: the similarity between each frame's and the\n"
+        "goal's projected tag corners, read at the labels' goal reference point. Prints a Markdown table "
+        "per\n"
+        "split (validity on frames with the tag in view, median and p90 errors, mean per-trajectory\n"
+        "Spearman ρ between d(e) and E_tag, tracking IoU against the rendered mask) with issue 4's targets;\n"
+        "--json also writes them as JSON. Exit status 0 whatever the numbers.\n");
+    return 0;
+  }
+  auto features = wm::data::FeatureDatasetReader::open(required(a, "features"));
+  auto raw = wm::data::RawDatasetReader::open(required(a, "raw"));
+  const std::string which = a.opts.count("split") ? a.opts["split"] : "all";
+  const wm::data::Split& split = features->info().split;
+  std::vector<std::pair<std::string, std::vector<int64_t>>> parts;
+  if (which == "all" || which == "train") parts.emplace_back("train", split.train);
+  if (which == "all" || which == "val") parts.emplace_back("val", split.val);
+  if (which == "all" || which == "test") parts.emplace_back("test", split.test);
+  if (parts.empty())
+    throw std::invalid_argument("--split must be all, train, val or test, got '" + which + "'");
+  if (which == "all") {
+    std::vector<int64_t> every(size_t(features->size()));
+    for (int64_t i = 0; i < features->size(); ++i) every[size_t(i)] = i;
+    parts.emplace_back("all", every);
+  }
+  std::vector<std::pair<std::string, wm::data::LabelAccuracy>> rows;
+  for (auto& [name, idx] : parts) {
+    std::vector<int64_t> present;
+    for (int64_t i : idx)
+      if (i < features->size()) present.push_back(i);
+    wm::Progress progress("eval " + name, int64_t(present.size()), "traj");
+    rows.emplace_back(name, wm::data::evaluate_labels(*features, *raw, present,
+                                                      [&](int64_t d, int64_t) { progress.update(d); }));
+    progress.finish();
+  }
+  const auto& info = features->info();
+  std::printf(
+      "labels: %s\nbackbone: %s\nσ (train, %lld frames): Δx %.4f  Δy %.4f  Δlog s %.4f  Δθ %.4f rad\n\n%s",
+      required(a, "features").c_str(), info.backbone.c_str(), (long long)info.sigma_frames, info.sigma[0],
+      info.sigma[1], info.sigma[2], info.sigma[3], wm::data::label_accuracy_markdown(rows).c_str());
+  if (a.opts.count("json")) {
+    const std::string path = a.opts["json"], tmp = path + ".tmp";
+    {
+      std::ofstream out(tmp);
+      out << wm::data::label_accuracy_json(rows).dump(2) << "\n";
+      if (!out) throw std::runtime_error(tmp + ": cannot write");
+    }
+    std::filesystem::rename(tmp, path);
+  }
+  return 0;
+}
+
+int cmd_label(int argc, char** argv) {
+  if (argc >= 3 && std::string(argv[2]) == "eval") return cmd_label_eval(argc, argv);
+  Args a = parse(argc, argv, 2, {"resume"}, {"config", "raw", "out"});
+  if (a.help) {
+    std::printf(
+        "usage: wmvs label --config configs/label/<name>.json --raw <raw>.h5 --out <features>.h5 [--resume]\n"
+        "       wmvs label eval --help\n"
+        "Fits the D→32 channel map on training frames, then per trajectory segments the goal image once,\n"
+        "associates the initial image, tracks every frame causally and writes the 33×32×32 adapter input\n"
+        "(float16), e_t, m_t, match and inlier counts and the mask warp; σ is fitted on the training split\n"
+        "at the end. Layout: data/README.md. The output is never overwritten: Ctrl-C finishes the current\n"
+        "trajectories and exits 130; --resume continues.\n");
+    return 0;
+  }
+  const std::string config = required(a, "config"), raw = required(a, "raw"), out = required(a, "out");
+  const wm::data::LabelConfig cfg = wm::data::load_label_config(config);
+  std::signal(SIGINT, on_signal);
+  std::signal(SIGTERM, on_signal);
+  auto reader = wm::data::RawDatasetReader::open(raw);
+  wm::Progress progress("label", reader->size(), "traj");
+  reader.reset();
+  const auto start = std::chrono::steady_clock::now();
+  int64_t frames = 0;
+  const bool complete = wm::data::label_dataset(
+      cfg, raw, out, a.opts.count("resume") > 0, g_stop, [&](const wm::data::LabelProgress& p) {
+        frames = p.frames;
+        const double s = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+        char note[64];
+        std::snprintf(note, sizeof note, "%.1f frames/s", double(p.frames) / s);
+        progress.update(p.done, note);
+      });
+  if (!complete) {
+    std::fprintf(stderr, "\ninterrupted: %s is valid but unfinished; continue with --resume\n", out.c_str());
+    return 130;
+  }
+  const double s = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+  char note[160];
+  std::snprintf(note, sizeof note, "%s (%lld frames this run, %.1f frames/s)", out.c_str(), (long long)frames,
+                s > 0 ? double(frames) / s : 0.0);
+  progress.finish(note);
+  return 0;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -165,9 +274,11 @@ int main(int argc, char** argv) {
     return argc < 2 ? 2 : 0;
   }
   std::string cmd = argv[1];
+  wm::keep_freed_memory();
   try {
     if (cmd == "collect") return cmd_collect(argc, argv);
     if (cmd == "data") return cmd_data(argc, argv);
+    if (cmd == "label") return cmd_label(argc, argv);
     std::fprintf(stderr, "wmvs: unknown command '%s'\n\n%s", cmd.c_str(), kUsage);
     return 2;
   } catch (const std::exception& e) {

@@ -1,0 +1,63 @@
+#pragma once
+// Offline labeling (SPEC §5, paper §III-A/B): raw dataset → feature dataset. Per trajectory the goal
+// image is segmented once, the initial image associated to it, every frame tracked causally; each frame
+// gets its adapter input (32 channel-map components + the tracked mask), its servo coordinate e_t and
+// validity m_t. The channel map is fitted before labeling and σ after it, both on the TRAINING split only.
+//
+// Ground truth: the only simulator ground truth this reads is the goal image's rendered target mask, and
+// only when the segmenter is "roi" with roi_source "simulator" (a user's box drawn around it, then GrabCut)
+// or "simulator_mask" (the mask itself; SPEC §5 allows the simulator to supply the goal region). No
+// other ground truth (tag corners, poses, masks of other frames, goal joints) is ever opened here.
+#include <atomic>
+#include <functional>
+#include <string>
+
+#include "data/feature_dataset.h"
+#include "deploy/perception/perception_config.h"
+
+namespace wm::data {
+
+struct LabelConfig {
+  deploy::BackboneConfig backbone;
+  deploy::TrackerOptions tracker;
+  // Goal region: "roi" (a box refined by GrabCut) or "simulator_mask".
+  std::string segmenter = "roi";
+  std::string roi_source = "simulator";  // "simulator" (box around the rendered goal mask) or "file"
+  std::string roi_file;                  // JSON {"<trajectory index>": [x, y, w, h], ...} when "file"
+  int roi_margin = 8;                    // px the simulated user leaves around the target
+  int grabcut_iterations = 3;
+  // Channel map: fitted on frames of up to `trajectories` training trajectories (evenly spaced in the
+  // sorted training list), `frames_per_trajectory` frames each (evenly spaced), every cell.
+  int channel_map_trajectories = 40, channel_map_frames_per_trajectory = 3;
+  bool has_intrinsics = false;  // "camera": {fx, fy, cx, cy}; else the raw file's collection config
+  deploy::Intrinsics intrinsics;
+  int threads = 0;  // trajectories labeled in parallel (0 = OpenMP's thread count)
+  std::string json;
+};
+
+// Reads configs/label/<name>.json strictly.
+LabelConfig load_label_config(const std::string& path);
+
+// The camera intrinsics labels are expressed in: the config's, else the simulator collection config's
+// "rig.scene.camera" (defaults of the simulated camera where it gives none). Throws for imported data
+// without intrinsics in the label config.
+deploy::Intrinsics label_intrinsics(const LabelConfig& cfg, const RawDatasetReader& raw);
+
+// Fits the channel map on training frames of `raw` (deterministic; reads nothing outside the training split).
+deploy::ChannelMap fit_training_channel_map(const LabelConfig& cfg, const RawDatasetReader& raw,
+                                            int64_t* frames_used);
+
+// σ: per-component root mean square of e over the valid frames of the training trajectories in `features`.
+std::array<double, 4> fit_sigma(const FeatureDatasetReader& features, int64_t* frames_used);
+
+struct LabelProgress {
+  int64_t done = 0, total = 0, frames = 0;
+};
+
+// Labels every trajectory of `raw_path` into `out_path` (created; with `resume`, continued). Stops between
+// trajectories when `stop` becomes true; returns true when the file is complete (σ written).
+bool label_dataset(const LabelConfig& cfg, const std::string& raw_path, const std::string& out_path,
+                   bool resume, const std::atomic<bool>& stop,
+                   const std::function<void(const LabelProgress&)>& progress);
+
+}  // namespace wm::data
