@@ -4,8 +4,10 @@
 #include <stdexcept>
 #include <string>
 
-// GCC 12 reports false "may be used uninitialized" warnings inside Eigen's AVX-512 packet code.
+// GCC 12 reports false "(may be) used uninitialized" warnings inside Eigen's AVX-512 packet code (the
+// intrinsics' own `__m512d __Y = __Y;` idiom).
 #pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+#pragma GCC diagnostic ignored "-Wuninitialized"
 #include <Eigen/Eigenvalues>
 
 namespace wm::deploy {

@@ -1,0 +1,108 @@
+#pragma once
+// The WM-VS world model: a visual adapter on dense descriptor maps, a causal temporal encoder over the
+// last h+1 steps, a latent dynamics model and a servo-error head. The layout mirrors the PyTorch
+// reference (shared/anchors/torch_wmvs.py) module for module, so weights map one to one
+// (tests/torch_reference/world_model_ref.py holds the name mapping).
+#include <cstdint>
+#include <memory>
+#include <vector>
+
+#include "core/rng.h"
+#include "nn/layers.h"
+#include "nn/transformer.h"
+
+namespace wm::nn {
+
+struct WorldModelConfig {
+  int64_t latent = 256;  // D: adapter output, token width, z
+  int layers = 8;
+  int heads = 8;
+  int64_t ff = 512;
+  int history = 10;  // h: the encoder sees at most h+1 tokens
+  // Residual branch channel widths, one depthwise+pointwise stage each; every stage after the first halves
+  // the spatial size.
+  std::vector<int64_t> adapter_widths = {64, 128, 128};
+  int pool = 8;  // anchor branch: adaptive average pool to pool x pool
+  // The anchor projection depends on this seed only, not on the model's init seed, so the fixed
+  // projection is the same across runs that differ in initialization (as the reference's own generator).
+  uint64_t anchor_seed = 1234;
+  int groups = 8;  // GroupNorm groups in the adapter
+  int64_t error_dim = 4;
+  int64_t dynamics_hidden = 512;
+  int64_t error_hidden = 256;
+  int64_t q_dim = 7;
+  int64_t action_dim = 7;
+  int64_t in_channels = 33;  // 32 descriptor channels + 1 mask channel
+  int64_t image_size = 32;   // square input maps
+
+  // Small sizes for gradient checks; the code path is the paper's.
+  static WorldModelConfig tiny();
+  int64_t tokens() const { return history + 1; }
+  int64_t token_in() const { return latent + q_dim + action_dim + 1; }  // [v, q, a_prev, dt]
+};
+
+// (N,C,S,S) -> (N,D) = LayerNorm(anchor + residual).
+class VisualAdapter : public Module {
+ public:
+  VisualAdapter(const WorldModelConfig& cfg, Rng& rng);
+  Tensor forward(const Tensor& x) const;
+  WorldModelConfig cfg;
+  Tensor anchor_proj;  // buffer (C·pool², D), never trained
+  // dw[i]: depthwise 3x3 (stride 1 for i = 0, else 2), pw[i]: pointwise, gn[i]: GroupNorm.
+  std::vector<std::shared_ptr<Conv2d>> dw, pw;
+  std::vector<std::shared_ptr<GroupNorm>> gn;
+  std::shared_ptr<Linear> proj;  // flattened last stage -> D
+  std::shared_ptr<LayerNorm> norm;
+};
+
+class TemporalEncoder : public Module {
+ public:
+  TemporalEncoder(const WorldModelConfig& cfg, Rng& rng);
+  // v (B,L,D), q (B,L,q_dim), a_prev (B,L,action_dim), dt (B,L,1), 1 <= L <= h+1 -> z (B,D): the
+  // normalized output at the last token, under a causal mask.
+  Tensor forward(const Tensor& v, const Tensor& q, const Tensor& a_prev, const Tensor& dt) const;
+  // v_g (B,D) -> z_g (B,D): one token at position 0 whose proprio fields are zeros, so the goal latent
+  // never depends on the goal joint state.
+  Tensor encode_goal(const Tensor& v_g) const;
+  WorldModelConfig cfg;
+  std::shared_ptr<Linear> tok;
+  std::shared_ptr<PositionalEmbedding> pos;
+  std::shared_ptr<TransformerEncoder> layers;
+  std::shared_ptr<LayerNorm> norm;
+
+ private:
+  Tensor encode_tokens(const Tensor& tokens) const;  // (B,L,token_in) -> (B,D)
+};
+
+class Dynamics : public Module {
+ public:
+  Dynamics(const WorldModelConfig& cfg, Rng& rng);
+  // z (B,D), q (B,q_dim), dq_dt (B,action_dim) = joint velocity command · dt, dt (B,1) -> z_next (B,D)
+  // = z + MLP([z, q, dq_dt, dt]).
+  Tensor forward(const Tensor& z, const Tensor& q, const Tensor& dq_dt, const Tensor& dt) const;
+  WorldModelConfig cfg;
+  std::shared_ptr<MLP> mlp;
+};
+
+class ErrorHead : public Module {
+ public:
+  ErrorHead(const WorldModelConfig& cfg, Rng& rng);
+  // z, z_g (B,D) -> e (B,error_dim) = MLP([z, z_g, z - z_g]).
+  Tensor forward(const Tensor& z, const Tensor& z_g) const;
+  WorldModelConfig cfg;
+  std::shared_ptr<MLP> mlp;
+};
+
+// Children "adapter", "encoder", "dyn", "err", initialized in that order from one generator.
+class WorldModel : public Module {
+ public:
+  WorldModel(const WorldModelConfig& cfg, Rng& rng);
+  WorldModel(const WorldModelConfig& cfg, uint64_t seed);
+  WorldModelConfig cfg;
+  std::shared_ptr<VisualAdapter> adapter;
+  std::shared_ptr<TemporalEncoder> encoder;
+  std::shared_ptr<Dynamics> dyn;
+  std::shared_ptr<ErrorHead> err;
+};
+
+}  // namespace wm::nn
