@@ -6,6 +6,7 @@
 
 #include "bench_common.h"
 #include "core/autograd.h"
+#include "core/memory.h"
 #include "core/ops/elementwise.h"
 #include "core/ops/loss.h"
 #include "core/ops/reduce.h"
@@ -41,6 +42,7 @@ int main(int argc, char** argv) {
     }
   }
   omp_set_num_threads(threads);
+  keep_freed_memory();  // as the wmvs tool does: scratch outside the tensor pool stays mapped
   const nn::WorldModelConfig cfg;
   nn::WorldModel model(cfg, 0);
   AdamW opt(model.param_refs(), AdamWOptions{3e-4, 0.9, 0.999, 1e-8, 0.01});
