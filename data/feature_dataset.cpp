@@ -13,20 +13,9 @@ constexpr const char* kFormat = "wmvs-features";
 constexpr int kVersion = 1;
 constexpr hsize_t kInputSize = hsize_t(deploy::kAdapterInputChannels) * deploy::kCells;  // 33·32·32
 
-std::string traj_name(int64_t i) {
-  char buf[32];
-  std::snprintf(buf, sizeof buf, "%06lld", static_cast<long long>(i));
-  return buf;
-}
-
-template <class F>
-auto guard(const std::string& path, F&& f) -> decltype(f()) {
-  try {
-    return f();
-  } catch (const H5::Exception& e) {
-    throw std::runtime_error(path + ": HDF5 error: " + h5::describe(e));
-  }
-}
+using h5::guard;
+using h5::open_file;
+using h5::traj_name;
 
 // IEEE binary16 as an HDF5 type (HDF5 1.10 predefines none); h5py reads it as numpy float16.
 H5::FloatType half_type() {
@@ -321,15 +310,6 @@ class Reader final : public FeatureDatasetReader {
   FeatureInfo info_;
   int64_t size_;
 };
-
-H5::H5File open_file(const std::string& path, unsigned flags) {
-  if (!std::filesystem::exists(path)) throw std::runtime_error(path + ": no such file");
-  try {
-    return H5::H5File(path, flags);
-  } catch (const H5::Exception& e) {
-    throw std::runtime_error(path + ": cannot open (truncated or corrupt HDF5 file?): " + h5::describe(e));
-  }
-}
 
 }  // namespace
 

@@ -1,5 +1,8 @@
 #include "data/hdf5_util.h"
 
+#include <cstdio>
+#include <filesystem>
+
 #include <stdexcept>
 
 namespace wm::data::h5 {
@@ -169,6 +172,23 @@ std::vector<std::vector<uint8_t>> read_vlen(const H5::DataSet& ds) {
   }
   H5Dvlen_reclaim(vt.getId(), sp.getId(), H5P_DEFAULT, buf.data());
   return out;
+}
+
+std::string traj_name(int64_t index) {
+  char buf[32];
+  std::snprintf(buf, sizeof buf, "%06lld", static_cast<long long>(index));
+  return buf;
+}
+
+H5::H5File open_file(const std::string& path, unsigned flags) {
+  if (!std::filesystem::exists(path)) throw std::runtime_error(path + ": no such file");
+  htri_t is = H5Fis_hdf5(path.c_str());
+  if (is <= 0) throw std::runtime_error(path + ": not an HDF5 file (no HDF5 signature)");
+  try {
+    return H5::H5File(path, flags);
+  } catch (const H5::Exception& e) {
+    throw std::runtime_error(path + ": cannot open (truncated or corrupt HDF5 file?): " + describe(e));
+  }
 }
 
 }  // namespace wm::data::h5

@@ -6,6 +6,7 @@
 
 #include <cstdint>
 #include <mutex>
+#include <stdexcept>
 #include <string>
 #include <vector>
 
@@ -19,6 +20,22 @@ void quiet();
 std::string describe(const H5::Exception& e);
 
 std::string shape_str(const std::vector<hsize_t>& dims);  // "(5,6)"
+
+// Trajectory group name "%06d", shared by the raw and the feature file layouts.
+std::string traj_name(int64_t index);
+// Opens an existing file; a missing file, one without the HDF5 signature and one HDF5 cannot open
+// (truncated, corrupt) each get a std::runtime_error naming the path.
+H5::H5File open_file(const std::string& path, unsigned flags);
+
+// Runs f, turning HDF5 exceptions into std::runtime_error naming the file.
+template <class F>
+auto guard(const std::string& path, F&& f) -> decltype(f()) {
+  try {
+    return f();
+  } catch (const H5::Exception& e) {
+    throw std::runtime_error(path + ": HDF5 error: " + describe(e));
+  }
+}
 std::vector<hsize_t> dims_of(const H5::DataSet& ds);
 bool exists(const H5::Group& g, const std::string& name);  // H5Lexists on a direct child
 

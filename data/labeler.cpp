@@ -111,13 +111,12 @@ deploy::Intrinsics label_intrinsics(const LabelConfig& cfg, const RawDatasetRead
   return k;
 }
 
-deploy::ChannelMap fit_training_channel_map(const LabelConfig& cfg, const RawDatasetReader& raw,
-                                            int64_t* frames_used) {
+deploy::ChannelMap fit_training_channel_map(nn::Backbone& backbone, const LabelConfig& cfg,
+                                            const RawDatasetReader& raw, int64_t* frames_used) {
   const std::vector<int64_t>& train = raw.info().split.train;
   if (train.empty())
     throw std::runtime_error(raw.path() + ": the training split is empty; cannot fit the channel map");
   const int64_t n = std::min<int64_t>(cfg.channel_map_trajectories, int64_t(train.size()));
-  auto backbone = deploy::make_backbone(cfg.backbone);
   std::vector<float> cells;
   deploy::DescriptorGrid grid;
   cv::Mat scratch;
@@ -129,13 +128,13 @@ deploy::ChannelMap fit_training_channel_map(const LabelConfig& cfg, const RawDat
     const int64_t T = int64_t(r.frames.size()),
                   f = std::min<int64_t>(cfg.channel_map_frames_per_trajectory, T);
     for (int64_t k = 0; k < f; ++k) {
-      deploy::describe_frame(*backbone, r.frames[size_t(k * T / f)], grid, scratch);
+      deploy::describe_frame(backbone, r.frames[size_t(k * T / f)], grid, scratch);
       cells.insert(cells.end(), grid.data.begin(), grid.data.end());
       ++frames;
     }
   }
   if (frames_used) *frames_used = frames;
-  return deploy::fit_channel_map(cells, int64_t(cells.size() / size_t(backbone->dim())), backbone->dim());
+  return deploy::fit_channel_map(cells, int64_t(cells.size() / size_t(backbone.dim())), backbone.dim());
 }
 
 std::array<double, 4> fit_sigma(const FeatureDatasetReader& features, int64_t* frames_used) {
@@ -235,7 +234,15 @@ bool label_dataset(const LabelConfig& cfg, const std::string& raw_path, const st
                    const std::function<void(const LabelProgress&)>& progress) {
   auto raw = RawDatasetReader::open(raw_path);
   const deploy::Intrinsics K = label_intrinsics(cfg, *raw);
-  const std::string identity = deploy::make_backbone(cfg.backbone)->identity();
+  // Worker 0's backbone also names the output and fits the channel map: a DINOv2 load is ~0.5 s.
+  const int threads = std::max(1, cfg.threads > 0 ? cfg.threads : omp_get_max_threads());
+  std::vector<Worker> workers(static_cast<size_t>(threads));
+  for (Worker& w : workers) {
+    w.backbone = deploy::make_backbone(cfg.backbone);
+    w.tracker = std::make_unique<deploy::TargetTracker>(*w.backbone, K, cfg.tracker);
+  }
+  nn::Backbone& backbone = *workers[0].backbone;
+  const std::string identity = backbone.identity();
   const std::string segmenter =
       cfg.segmenter == "roi" ? deploy::RoiSegmenter(cfg.grabcut_iterations).name() + " roi=" + cfg.roi_source
                              : std::string("simulator_mask");
@@ -260,11 +267,11 @@ bool label_dataset(const LabelConfig& cfg, const std::string& raw_path, const st
     info.backbone = identity;
     info.segmenter = segmenter;
     info.config_json = cfg.json;
-    info.backbone_dim = deploy::make_backbone(cfg.backbone)->dim();
+    info.backbone_dim = backbone.dim();
     info.intrinsics = {K.fx, K.fy, K.cx, K.cy};
     info.split = raw->info().split;
     info.planned = raw->size();
-    info.channel_map = fit_training_channel_map(cfg, *raw, &info.channel_map_frames);
+    info.channel_map = fit_training_channel_map(backbone, cfg, *raw, &info.channel_map_frames);
     writer = FeatureDatasetWriter::create(out_path, info);
   }
   const deploy::ChannelMap map = writer->info().channel_map;
@@ -272,12 +279,6 @@ bool label_dataset(const LabelConfig& cfg, const std::string& raw_path, const st
                                                ? load_rois(cfg.roi_file)
                                                : std::map<int64_t, cv::Rect>{};
 
-  const int threads = std::max(1, cfg.threads > 0 ? cfg.threads : omp_get_max_threads());
-  std::vector<Worker> workers(static_cast<size_t>(threads));
-  for (Worker& w : workers) {
-    w.backbone = deploy::make_backbone(cfg.backbone);
-    w.tracker = std::make_unique<deploy::TargetTracker>(*w.backbone, K, cfg.tracker);
-  }
   // One trajectory per worker at a time; each worker runs its kernels single-threaded, which is faster
   // here than splitting every small image operation across the cores.
   const int cv_threads = cv::getNumThreads();

@@ -43,9 +43,10 @@ LabelConfig load_label_config(const std::string& path);
 // without intrinsics in the label config.
 deploy::Intrinsics label_intrinsics(const LabelConfig& cfg, const RawDatasetReader& raw);
 
-// Fits the channel map on training frames of `raw` (deterministic; reads nothing outside the training split).
-deploy::ChannelMap fit_training_channel_map(const LabelConfig& cfg, const RawDatasetReader& raw,
-                                            int64_t* frames_used);
+// Fits the channel map on training frames of `raw` described by `backbone` (the one cfg.backbone makes;
+// deterministic; reads nothing outside the training split).
+deploy::ChannelMap fit_training_channel_map(nn::Backbone& backbone, const LabelConfig& cfg,
+                                            const RawDatasetReader& raw, int64_t* frames_used);
 
 // σ: per-component root mean square of e over the valid frames of the training trajectories in `features`.
 std::array<double, 4> fit_sigma(const FeatureDatasetReader& features, int64_t* frames_used);

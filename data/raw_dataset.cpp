@@ -44,20 +44,14 @@ constexpr const char* kFormat = "wmvs-raw";
 constexpr int kVersion = 1;
 constexpr const char* kGtNote = "simulator ground truth: never a model input";
 
-std::string traj_name(int64_t i) {
-  char buf[32];
-  std::snprintf(buf, sizeof buf, "%06lld", static_cast<long long>(i));
-  return buf;
-}
+using h5::traj_name;
 std::string traj_path(int64_t i) { return "/trajectories/" + traj_name(i); }
 
-// Runs f, turning HDF5 and OpenCV exceptions into std::runtime_error naming the file.
+// h5::guard, plus OpenCV exceptions (image codecs) turned into std::runtime_error naming the file.
 template <class F>
 auto guard(const std::string& path, F&& f) -> decltype(f()) {
   try {
-    return f();
-  } catch (const H5::Exception& e) {
-    throw std::runtime_error(path + ": HDF5 error: " + h5::describe(e));
+    return h5::guard(path, f);
   } catch (const cv::Exception& e) {
     throw std::runtime_error(path + ": OpenCV error: " + e.what());
   }
@@ -607,16 +601,7 @@ void check_split(DatasetInfo& info, int64_t size, const std::string& path) {
   }
 }
 
-H5::H5File open_file(const std::string& path, unsigned flags) {
-  if (!std::filesystem::exists(path)) throw std::runtime_error(path + ": no such file");
-  htri_t is = H5Fis_hdf5(path.c_str());
-  if (is <= 0) throw std::runtime_error(path + ": not an HDF5 file (no HDF5 signature)");
-  try {
-    return H5::H5File(path, flags);
-  } catch (const H5::Exception& e) {
-    throw std::runtime_error(path + ": cannot open (truncated or corrupt HDF5 file?): " + h5::describe(e));
-  }
-}
+using h5::open_file;
 
 }  // namespace
 

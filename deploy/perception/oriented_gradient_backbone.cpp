@@ -11,7 +11,7 @@
 namespace wm::deploy {
 namespace {
 
-constexpr int kCells = 4, kBins = 8;
+constexpr int kHistCells = 4, kBins = 8;  // 4×4 histogram cells per descriptor, 8 angle bins
 constexpr double kTwoPi = 2.0 * M_PI;
 // Descriptors are computed at this frame width (aspect kept): enough for the tag's bits (about 5 px each at
 // a 0.6 m viewing distance) and 4× fewer pixels to filter than 640×480.
@@ -122,15 +122,15 @@ void OrientedGradientBackbone::describe(const nn::RgbView& rgb, float* out) {
   const double sigma_o = opt_.orientation_sigma * scale * pool * (rgb.width / 640.0);
   const double cell_w = double(blurred_.cols) / G, cell_h = double(blurred_.rows) / G;
   // Fixed sampling lattices and their Gaussian weights.
-  float orient_w[25], desc_w[kCells * kCells];
+  float orient_w[25], desc_w[kHistCells * kHistCells];
   for (int i = -2; i <= 2; ++i)
     for (int j = -2; j <= 2; ++j)
       orient_w[(i + 2) * 5 + j + 2] =
           float(std::exp(-(i * i + j * j) * cell * cell / (2 * sigma_o * sigma_o)));
-  for (int i = 0; i < kCells; ++i)
-    for (int j = 0; j < kCells; ++j) {
+  for (int i = 0; i < kHistCells; ++i)
+    for (int j = 0; j < kHistCells; ++j) {
       const double ox = (j - 1.5) * cell, oy = (i - 1.5) * cell;
-      desc_w[i * kCells + j] = float(std::exp(-(ox * ox + oy * oy) / (2 * (2 * cell) * (2 * cell))));
+      desc_w[i * kHistCells + j] = float(std::exp(-(ox * ox + oy * oy) / (2 * (2 * cell) * (2 * cell))));
     }
   parallel_for(G * G, int64_t(G) * G * 4000, [&](int64_t begin, int64_t end) {
     float hist[kMaxChannels], sampled[kMaxChannels], bin_w[kBins * kMaxChannels];
@@ -165,15 +165,15 @@ void OrientedGradientBackbone::describe(const nn::RgbView& rgb, float* out) {
         }
       }
       float* d = out + idx * D;
-      for (int i = 0; i < kCells; ++i)
-        for (int j = 0; j < kCells; ++j) {
+      for (int i = 0; i < kHistCells; ++i)
+        for (int j = 0; j < kHistCells; ++j) {
           const float ox = float((j - 1.5) * cell), oy = float((i - 1.5) * cell);
           sample(blurred_, B, cx + c * ox - s * oy, cy + s * ox + c * oy, sampled);
-          const float w = desc_w[i * kCells + j];
+          const float w = desc_w[i * kHistCells + j];
           for (int k = 0; k < kBins; ++k) {
             float acc = 0;
             for (int b = 0; b < B; ++b) acc += bin_w[k * B + b] * sampled[b];
-            d[(i * kCells + j) * kBins + k] = w * acc;
+            d[(i * kHistCells + j) * kBins + k] = w * acc;
           }
         }
       // SIFT normalization: unit length, clip dominant entries, unit length again.

@@ -139,8 +139,7 @@ bool TargetTracker::align(const cv::Mat& rgb, cv::Matx33d predicted, int passes,
                    cv::INTER_LINEAR | cv::WARP_INVERSE_MAP, cv::BORDER_CONSTANT, cv::Scalar(0, 0, 0));
     describe_frame(backbone_, warped_rgb_, warped_, scratch_);
     const MatchOptions& mo = pass == 0 ? first_pass : opt_.aligned_match;
-    aligned_matches_ =
-        mutual_matches(goal_, goal_region_, warped_, std::vector<uint8_t>(size_t(kCells), 1), mo);
+    aligned_matches_ = mutual_matches(goal_, goal_region_, warped_, all_cells_, mo);
     SimilarityEstimate est = estimate_similarity(aligned_matches_, warped_.cell_width(), opt_.similarity);
     result_.similarity = est;
     if (!est.valid) return false;
@@ -179,9 +178,8 @@ bool TargetTracker::align(const cv::Mat& rgb, cv::Matx33d predicted, int passes,
 bool TargetTracker::full_association(const cv::Mat& rgb) {
   int best_inliers = -1;
   cv::Matx33d best = cv::Matx33d::eye();
-  const std::vector<uint8_t> everywhere(size_t(kCells), 1);
   for (const GoalView& v : goal_views_) {
-    const std::vector<Match> m = mutual_matches(v.grid, v.region, current_, everywhere, opt_.match);
+    const std::vector<Match> m = mutual_matches(v.grid, v.region, current_, all_cells_, opt_.match);
     const SimilarityEstimate est = estimate_similarity(m, current_.cell_width(), opt_.similarity);
     if (est.valid && est.inliers > best_inliers) {
       best_inliers = est.inliers;
@@ -226,8 +224,8 @@ void TargetTracker::build_goal_views(const cv::Mat& goal_rgb) {
 }
 
 bool TargetTracker::direct(const cv::Matx33d& predicted, int min_inliers) {
-  const std::vector<Match> m = mutual_matches(
-      goal_, goal_region_, current_, std::vector<uint8_t>(size_t(kCells), 1), opt_.direct_match, predicted);
+  const std::vector<Match> m =
+      mutual_matches(goal_, goal_region_, current_, all_cells_, opt_.direct_match, predicted);
   const SimilarityEstimate est = estimate_similarity(m, current_.cell_width(), opt_.similarity);
   if (!est.valid || est.inliers < min_inliers) return false;
   const cv::Matx33d s = to33(est.goal_to_current);

@@ -114,6 +114,7 @@ class TargetTracker {
   std::vector<cv::Point2d> goal_region_points_;  // goal mask samples for the similarity fit
   std::vector<float> goal_coverage_;
   std::vector<uint8_t> goal_region_, last_region_;
+  const std::vector<uint8_t> all_cells_ = std::vector<uint8_t>(size_t(kCells), 1);  // full-frame search
   std::vector<Match> aligned_matches_;
   struct GoalView {
     cv::Matx33d goal_to_view;
