@@ -1,6 +1,8 @@
 // Data collection on the simulated rig: determinism, interruption and resume, split, config errors.
 #include <gtest/gtest.h>
 
+#include "cli_util.h"
+
 #include <cstdlib>
 #include <filesystem>
 #include <fstream>
@@ -49,12 +51,7 @@ void expect_same_trajectory(const data::TrajectoryRecord& a, const data::Traject
 }
 
 std::string run_cli(const std::string& args, int* code) {
-  std::string out = temp_path("cli_output.txt");
-  std::string cmd = std::string(WMVS_CLI) + " " + args + " > " + out + " 2>&1";
-  int rc = std::system(cmd.c_str());
-  *code = WIFEXITED(rc) ? WEXITSTATUS(rc) : -1;
-  std::ifstream in(out);
-  return std::string(std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>());
+  return wm::testing::run_cli(args, code, temp_path("cli_output.txt"));
 }
 
 }  // namespace

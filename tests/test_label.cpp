@@ -2,6 +2,8 @@
 // interruption and resume, σ and the channel map depending on the training split only, errors.
 #include <gtest/gtest.h>
 
+#include "cli_util.h"
+
 #include <atomic>
 #include <cstdlib>
 #include <filesystem>
@@ -31,11 +33,7 @@ fs::path dir() {
 }
 
 std::string run_cli(const std::string& args, int* code) {
-  const std::string out = (dir() / "cli_output.txt").string();
-  const int rc = std::system((std::string(WMVS_CLI) + " " + args + " > " + out + " 2>&1").c_str());
-  *code = WIFEXITED(rc) ? WEXITSTATUS(rc) : -1;
-  std::ifstream in(out);
-  return std::string(std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>());
+  return wm::testing::run_cli(args, code, (dir() / "cli_output.txt").string());
 }
 
 // The tiny raw dataset, collected once.

@@ -18,6 +18,7 @@
 #include "data/labeler.h"
 #include "data/raw_dataset.h"
 #include "train/collect.h"
+#include "train/stage1.h"
 
 namespace {
 
@@ -40,6 +41,10 @@ const char* kUsage =
     "      validity; channel map and σ fitted on the training split.\n"
     "  label eval --features <features>.h5 --raw <raw>.h5 [--split all|train|val|test] [--json F]\n"
     "      Label accuracy against the simulator's ground truth (evaluation only).\n"
+    "  train --config configs/<paper|quick>/stage1.json [--features F] [--out DIR] [--resume]\n"
+    "      Train a stage from its config: early stopping on the validation split, checkpoints, metrics.\n"
+    "  eval --config <stage config> --split test [--features F] [--out DIR]\n"
+    "      Evaluate the trained stage on a split: Markdown + JSON report, training curves (PNG).\n"
     "\n"
     "Every command takes --help.\n";
 
@@ -266,6 +271,70 @@ int cmd_label(int argc, char** argv) {
   return 0;
 }
 
+int config_stage(const std::string& path) {
+  wm::ConfigReader root = wm::ConfigReader::from_file(path);
+  return int(root.integer_in("stage", 1, 2));
+}
+
+int cmd_train(int argc, char** argv) {
+  Args a = parse(argc, argv, 2, {"resume"}, {"config", "features", "out"});
+  if (a.help) {
+    std::printf(
+        "usage: wmvs train --config configs/<paper|quick>/stage1.json [--features F] [--out DIR] [--resume]\n"
+        "Trains the stage the config names (\"stage\": 1) on the feature file's training split, validating\n"
+        "every epoch on its validation split with early stopping. DIR (the config's \"out\" unless --out)\n"
+        "receives checkpoint.safetensors (resume state), best.safetensors (best validation weights),\n"
+        "metrics.jsonl and curves.png. Ctrl-C writes a checkpoint and exits 130; --resume continues it and\n"
+        "ends with the weights an uninterrupted run would have.\n");
+    return 0;
+  }
+  const std::string config = required(a, "config");
+  wm::train::StageRunOptions run;
+  run.features = a.opts.count("features") ? a.opts["features"] : "";
+  run.out = a.opts.count("out") ? a.opts["out"] : "";
+  run.resume = a.opts.count("resume") > 0;
+  run.stop = &g_stop;
+  std::signal(SIGINT, on_signal);
+  std::signal(SIGTERM, on_signal);
+  if (config_stage(config) != 1) throw std::invalid_argument(config + ": only Stage 1 training exists so far");
+  const wm::train::Stage1Config cfg = wm::train::load_stage1_config(config);
+  const wm::train::TrainResult r = wm::train::train_stage1(cfg, run);
+  const std::string dir = wm::train::run_dir(cfg.out, run, config);
+  if (r.interrupted) {
+    std::fprintf(stderr, "interrupted at step %lld: continue with --resume\n", (long long)r.steps);
+    return 130;
+  }
+  std::printf("%s: %s after %lld epochs (%lld steps); best validation objective %.6g at epoch %lld; weights in %s/best.safetensors\n",
+              config.c_str(), r.already_done ? "already finished" : ("stopped: " + r.stop_reason).c_str(),
+              (long long)r.epochs, (long long)r.steps, r.best_objective, (long long)r.best_epoch + 1, dir.c_str());
+  return 0;
+}
+
+int cmd_eval(int argc, char** argv) {
+  Args a = parse(argc, argv, 2, {}, {"config", "features", "out", "split"});
+  if (a.help) {
+    std::printf(
+        "usage: wmvs eval --config <stage config> --split test [--features F] [--out DIR]\n"
+        "Evaluates the best weights of the run the config names on a split (train, val or test; default test):\n"
+        "Stage 1: next-latent smooth-L1 and cosine, per-component MAE of the current and predicted next error\n"
+        "in σ units with the \"no change\" and \"mean\" baselines, per-trajectory Spearman ρ of d(ê) vs d(e),\n"
+        "and the sign accuracy of predicted progress. Writes eval_<split>.md/.json and curves.png into the\n"
+        "run directory and prints the Markdown.\n");
+    return 0;
+  }
+  const std::string config = required(a, "config");
+  wm::train::StageRunOptions run;
+  run.features = a.opts.count("features") ? a.opts["features"] : "";
+  run.out = a.opts.count("out") ? a.opts["out"] : "";
+  const std::string split = a.opts.count("split") ? a.opts["split"] : "test";
+  if (config_stage(config) != 1) throw std::invalid_argument(config + ": only Stage 1 evaluation exists so far");
+  const wm::train::Stage1Config cfg = wm::train::load_stage1_config(config);
+  std::string md;
+  wm::train::evaluate_stage1_run(cfg, run, split, &md);
+  std::printf("%s", md.c_str());
+  return 0;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -279,6 +348,8 @@ int main(int argc, char** argv) {
     if (cmd == "collect") return cmd_collect(argc, argv);
     if (cmd == "data") return cmd_data(argc, argv);
     if (cmd == "label") return cmd_label(argc, argv);
+    if (cmd == "train") return cmd_train(argc, argv);
+    if (cmd == "eval") return cmd_eval(argc, argv);
     std::fprintf(stderr, "wmvs: unknown command '%s'\n\n%s", cmd.c_str(), kUsage);
     return 2;
   } catch (const std::exception& e) {

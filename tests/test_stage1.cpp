@@ -1,0 +1,389 @@
+// Stage 1 end to end on the tiny simulated preset: windows and batches, the loss and its gradient in
+// float64, what may enter a batch, determinism, exact resume after a kill, evaluation, refusals.
+#include <gtest/gtest.h>
+
+#include <atomic>
+#include <cmath>
+#include <filesystem>
+#include <fstream>
+
+#include "cli_util.h"
+#include "core/ops/loss.h"
+#include "core/ops/reduce.h"
+#include "core/safetensors.h"
+#include "data/labeler.h"
+#include "gradcheck.h"
+#include "train/collect.h"
+#include "train/stage1.h"
+#include "train/stage1_eval.h"
+
+using namespace wm;
+using namespace wm::train;
+namespace fs = std::filesystem;
+
+namespace {
+
+const std::string kSource = WMVS_SOURCE_DIR;
+
+fs::path dir() {
+  static const fs::path d = [] {
+    fs::path p = fs::temp_directory_path() / "wmvs_test_stage1";
+    fs::remove_all(p);
+    fs::create_directories(p);
+    return p;
+  }();
+  return d;
+}
+
+std::string cli(const std::string& args, int* code, const std::string& env = "") {
+  return wm::testing::run_cli(args, code, (dir() / "cli_output.txt").string(), env);
+}
+
+// The tiny raw dataset, collected and labeled once. The raw file is then moved away: training must not
+// need it (it holds the simulator's ground truth; the feature file holds none).
+const std::string& features_path() {
+  static const std::string p = [] {
+    const std::string raw = (dir() / "raw.h5").string(), out = (dir() / "features.h5").string();
+    const train::CollectConfig cfg = train::load_collect_config(kSource + "/configs/collect/tiny.json");
+    data::DatasetInfo info;
+    info.source = "simulator";
+    info.config_json = cfg.json;
+    info.planned = cfg.trajectories;
+    info.frame_rate = cfg.frame_rate;
+    info.jpeg_quality = cfg.jpeg_quality;
+    info.split = data::make_split(cfg.trajectories, cfg.split_seed);
+    auto w = data::RawDatasetWriter::create(raw, info);
+    std::atomic<bool> stop{false};
+    train::collect(cfg, *w, stop, {});
+    w->close();
+    EXPECT_TRUE(data::label_dataset(data::load_label_config(kSource + "/configs/label/tiny.json"), raw, out, false,
+                                    stop, {}));
+    fs::rename(raw, dir() / "raw_moved_away.h5");
+    return out;
+  }();
+  return p;
+}
+
+// A Stage 1 config with tiny sizes; `patch` edits it before it is written.
+std::string write_config(const std::string& name, const std::function<void(nlohmann::json&)>& patch = {}) {
+  nlohmann::json c = {
+      {"stage", 1},
+      {"out", (dir() / ("run_" + name)).string()},
+      {"data", {{"features", features_path()}, {"backbone", "oriented_gradients"}}},
+      {"model", {{"latent", 16}, {"layers", 1}, {"heads", 2}, {"ff", 32}, {"history", 10},
+                 {"adapter_widths", {8, 16}}, {"groups", 4}, {"dynamics_hidden", 32}, {"error_hidden", 16}}},
+      {"loss", {{"lambda_e", 1.0}, {"lambda_f", 0.5}}},
+      {"optim", {{"lr", 3e-3}, {"warmup_steps", 2}, {"min_lr", 1e-5}}},
+      {"train", {{"batch", 16}, {"windows_per_run", 4}, {"max_epochs", 3}, {"patience", 5},
+                 {"checkpoint_every_steps", 3}, {"seed", 5}, {"hindsight_goals", 0.5}}}};
+  if (patch) patch(c);
+  const std::string path = (dir() / (name + ".json")).string();
+  std::ofstream(path) << c.dump(2);
+  return path;
+}
+
+const TrajectorySet& train_set() {
+  static const TrajectorySet s = [] {
+    auto r = data::FeatureDatasetReader::open(features_path());
+    return TrajectorySet::load(*r, r->info().split.train, ActionSource::kFiniteDifference);
+  }();
+  return s;
+}
+
+nn::WorldModelConfig tiny_model() {
+  ConfigReader r = ConfigReader::from_string(
+      R"({"latent": 16, "layers": 1, "heads": 2, "ff": 32, "adapter_widths": [8, 16], "groups": 4,
+          "dynamics_hidden": 32, "error_hidden": 16})",
+      "test");
+  return read_world_model_config(r);
+}
+
+std::vector<NamedTensor> tensors_of(const std::string& path) { return load_safetensors(path).tensors; }
+
+void expect_same_tensors(const std::string& a, const std::string& b) {
+  const auto x = tensors_of(a), y = tensors_of(b);
+  ASSERT_EQ(x.size(), y.size());
+  for (size_t i = 0; i < x.size(); ++i) {
+    ASSERT_EQ(x[i].name, y[i].name);
+    const Tensor p = x[i].tensor.contiguous(), q = y[i].tensor.contiguous();
+    ASSERT_EQ(p.shape(), q.shape()) << x[i].name;
+    ASSERT_EQ(0, std::memcmp(p.raw_data(), q.raw_data(), size_t(p.numel()) * dtype_size(p.dtype())))
+        << x[i].name << " differs";
+  }
+}
+
+}  // namespace
+
+TEST(Stage1Windows, TokensRepeatFrameZeroBeforeTheStartAndCarryTheActions) {
+  const TrajectorySet& set = train_set();
+  ASSERT_FALSE(set.trajectories.empty());
+  const ModelData& d = set.trajectories[0];
+  ASSERT_GE(d.frames, 4);
+  const int h = 10;
+  const WindowBatch b = make_batch(set, {{0, 2, -1}, {0, 3, -1}}, h);
+  ASSERT_EQ(b.L, h + 1);
+  // Window t = 2: tokens t−h … t+1 are frames 0 (repeated) … 0, 1, 2, 3.
+  for (int j = 0; j <= h + 1; ++j) {
+    const int frame = std::max(0, 2 - h + j);
+    const int64_t row = b.token_rows.values[size_t(j)];
+    // Row r of `images` holds that frame's adapter input: compare one value.
+    EXPECT_EQ(b.images.data<float>()[row * set.channels * 1024 + 5],
+              half_to_float(d.inputs[size_t(frame) * size_t(set.channels) * 1024 + 5]));
+    const float* ap = b.a_prev.data<float>() + j * 7;
+    const float* q = b.q.data<float>() + j * 7;
+    for (int c = 0; c < 7; ++c) {
+      EXPECT_EQ(q[c], d.q[size_t(frame) * 7 + c]);
+      const float expected = (2 - h + j) > 0 ? (d.q[size_t(frame) * 7 + c] - d.q[size_t(frame - 1) * 7 + c]) /
+                                                   d.dt[size_t(frame)]
+                                             : 0.f;
+      EXPECT_NEAR(ap[c], expected, 1e-5 * (1 + std::abs(expected)));
+    }
+  }
+  // The action of step t → t+1 is the finite difference over Δt_{t+1}; dt_t is that Δt.
+  for (int c = 0; c < 7; ++c)
+    EXPECT_NEAR(b.a_t.data<float>()[c] * b.dt_t.data<float>()[0], d.q[3 * 7 + c] - d.q[2 * 7 + c], 1e-6);
+  // Frames shared by the two windows are stored once: frames 0..4 and one goal.
+  EXPECT_EQ(b.images.size(0), 5 + 1);
+  EXPECT_EQ(b.goal_rows.values[0], b.goal_rows.values[1]);
+}
+
+TEST(Stage1Windows, HindsightGoalsRelabelRelativeToTheGoalFrame) {
+  const TrajectorySet& set = train_set();
+  const ModelData& d = set.trajectories[0];
+  int j = -1;
+  for (int k = 0; k < d.frames; ++k)
+    if (d.valid[k]) j = k;
+  ASSERT_GE(j, 0);
+  const WindowBatch a = make_batch(set, {{0, 1, -1}}, 10), b = make_batch(set, {{0, 1, j}}, 10);
+  for (int c = 0; c < 3; ++c)
+    EXPECT_NEAR(b.e_t.data<float>()[c], a.e_t.data<float>()[c] - d.e[size_t(j) * 4 + c], 1e-6);
+  // Rotation: the difference re-wrapped into (−π, π].
+  const double r = b.e_t.data<float>()[3] * set.sigma[3];
+  EXPECT_GT(r, -M_PI - 1e-6);
+  EXPECT_LE(r, M_PI + 1e-6);
+  EXPECT_NEAR(std::remainder((a.e_t.data<float>()[3] - d.e[size_t(j) * 4 + 3]) * set.sigma[3] - r, 2 * M_PI), 0, 1e-5);
+  // The goal image is frame j's adapter input.
+  const int64_t g = b.goal_rows.values[0];
+  EXPECT_EQ(b.images.data<float>()[g * set.channels * 1024 + 7], half_to_float(d.inputs[size_t(j) * set.channels * 1024 + 7]));
+  // Every window of an epoch appears exactly once, whatever the goals.
+  const auto batches = epoch_batches(set, 16, 4, 9, 2, 0.5);
+  size_t n = 0, hindsight = 0;
+  for (const auto& bw : batches)
+    for (const WindowRef& w : bw) ++n, hindsight += w.goal >= 0;
+  EXPECT_EQ(n, set.all_windows().size());
+  EXPECT_GT(hindsight, 0u);
+  EXPECT_LT(hindsight, n);
+}
+
+TEST(Stage1Loss, ElementwiseSmoothL1MatchesTheReducedLossAndItsGradient) {
+  Rng rng(3);
+  Tensor p = Tensor::randn({5, 4}, rng, DType::F64, 2.0);
+  p.set_requires_grad();
+  const Tensor t = Tensor::randn({5, 4}, rng, DType::F64);
+  EXPECT_NEAR(mean(smooth_l1_elementwise(p, t, 0.7)).item(), smooth_l1_loss(p, t, 0.7).item(), 1e-12);
+  EXPECT_TRUE(wm::testing::gradcheck([&] { return smooth_l1_elementwise(p, t, 0.7); }, {p}));
+}
+
+TEST(Stage1Loss, GradientMatchesFiniteDifferencesInFloat64) {
+  const TrajectorySet& set = train_set();
+  nn::WorldModel model(tiny_model(), 1);
+  model.to(DType::F64);
+  WindowBatch b = make_batch(set, {{0, 0, -1}, {0, 4, -1}, {1, 2, 3}}, 10);
+  for (Tensor* t : {&b.images, &b.q, &b.a_prev, &b.dt, &b.q_t, &b.a_t, &b.dt_t, &b.e_t, &b.e_tp1, &b.m_t, &b.m_tp1})
+    *t = t->to(DType::F64);
+  const Stage1LossConfig cfg;
+  // Parameters from every part the loss reaches: adapter, encoder, dynamics, error head.
+  std::vector<Tensor> wrt;
+  for (const NamedTensor& p : model.named_parameters())
+    if (p.name == "adapter.proj.bias" || p.name == "encoder.norm.weight" || p.name == "dyn.mlp.1.bias" ||
+        p.name == "err.mlp.0.bias" || p.name == "adapter.pw1.bias")
+      wrt.push_back(p.tensor);
+  ASSERT_EQ(wrt.size(), 5u) << "parameter names changed";
+  // The next-latent target is a stop-gradient: the analytic gradient treats it as a constant, which is the
+  // gradient of the loss with the target held at its current value.
+  const Tensor target = stage1_forward(model, b, cfg).z_target.detach().clone();
+  std::vector<Tensor> analytic;
+  model.zero_grad();
+  stage1_forward(model, b, cfg).loss.backward();
+  for (const Tensor& p : wrt) analytic.push_back(p.grad().clone());
+  model.zero_grad();
+  stage1_forward(model, b, cfg, target).loss.backward();
+  for (size_t i = 0; i < wrt.size(); ++i)
+    EXPECT_EQ(0, std::memcmp(analytic[i].raw_data(), wrt[i].grad().raw_data(), size_t(analytic[i].numel()) * 8));
+  model.zero_grad();
+  EXPECT_TRUE(wm::testing::gradcheck([&] { return stage1_forward(model, b, cfg, target).loss; }, wrt,
+                                     {1e-6, 1e-7, 1e-4}));
+}
+
+TEST(Stage1Loss, WeightsSwitchTermsAndMasksSilenceInvalidLabels) {
+  const TrajectorySet& set = train_set();
+  nn::WorldModel model(tiny_model(), 2);
+  const WindowBatch b = make_batch(set, {{0, 1, -1}, {1, 2, -1}, {2, 0, -1}}, 10);
+  Stage1LossConfig full, no_next = full, none = full;
+  no_next.lambda_f = 0, none.lambda_e = none.lambda_f = 0;
+  const Stage1Outputs o = stage1_forward(model, b, full);
+  EXPECT_NEAR(o.loss.item(), o.l_z_smooth_l1.item() + o.l_z_cosine.item() + o.l_e_current.item() + 0.5 * o.l_e_next.item(), 1e-6);
+  EXPECT_NEAR(stage1_forward(model, b, no_next).loss.item(), o.l_z_smooth_l1.item() + o.l_z_cosine.item() + o.l_e_current.item(), 1e-6);
+  EXPECT_NEAR(stage1_forward(model, b, none).loss.item(), o.l_z_smooth_l1.item() + o.l_z_cosine.item(), 1e-6);
+  // A label whose mask is 0 does not count, whatever its value.
+  WindowBatch poisoned = b;
+  poisoned.e_t = b.e_t.clone(), poisoned.m_t = b.m_t.clone();
+  poisoned.m_t.data<float>()[1] = 0;
+  for (int c = 0; c < 4; ++c) poisoned.e_t.data<float>()[4 + c] = 1e6f;
+  WindowBatch dropped = poisoned;
+  dropped.e_t = b.e_t.clone();
+  dropped.m_t = poisoned.m_t;
+  EXPECT_EQ(stage1_forward(model, poisoned, full).loss.item(), stage1_forward(model, dropped, full).loss.item());
+}
+
+// Nothing but model inputs and labels reaches a batch: poisoning every other field of the feature file
+// (mask warps, match counts, the goal mask and centroid) and the labels of invalid frames leaves the
+// batch and the loss bit-identical. The feature file holds no goal joint state or other simulator ground
+// truth to poison, and features_path() moved the raw file (which does) away before any of this runs.
+TEST(Stage1Inputs, PoisonedDiagnosticsAndGroundTruthNeverReachTheLoss) {
+  auto reader = data::FeatureDatasetReader::open(features_path());
+  const int64_t index = reader->info().split.train[0];
+  const data::FeatureTrajectory clean = reader->read(index);
+  data::FeatureTrajectory poisoned = clean;
+  for (auto& w : poisoned.warp) w.fill(NAN);
+  for (auto& m : poisoned.matches) m = -7;
+  for (auto& m : poisoned.inliers) m = 1 << 30;
+  for (auto& r : poisoned.reassociated) r = 1;
+  poisoned.goal_reference = {NAN, NAN};
+  poisoned.goal_mask_png.assign(10, 0xff);
+  for (size_t k = 0; k < poisoned.e.size(); ++k)
+    if (!poisoned.valid[k]) poisoned.e[k] = {NAN, 1e9, -1e9, NAN};
+  TrajectorySet a, b;
+  a.sigma = b.sigma = reader->info().sigma;
+  a.channels = b.channels = 33, a.size = b.size = 32;
+  a.trajectories.push_back(ModelData::from_features(clean, index, ActionSource::kFiniteDifference, a.sigma));
+  b.trajectories.push_back(ModelData::from_features(poisoned, index, ActionSource::kFiniteDifference, b.sigma));
+  std::vector<WindowRef> w;
+  for (const WindowRef& r : a.all_windows()) w.push_back(r);
+  const WindowBatch x = make_batch(a, w, 10), y = make_batch(b, w, 10);
+  nn::WorldModel model(tiny_model(), 4);
+  EXPECT_EQ(stage1_forward(model, x, {}).loss.item(), stage1_forward(model, y, {}).loss.item());
+  for (const auto& [p, q] : std::vector<std::pair<Tensor, Tensor>>{
+           {x.images, y.images}, {x.q, y.q}, {x.a_prev, y.a_prev}, {x.dt, y.dt}, {x.e_t, y.e_t}, {x.e_tp1, y.e_tp1}})
+    EXPECT_EQ(0, std::memcmp(p.raw_data(), q.raw_data(), size_t(p.numel()) * 4));
+}
+
+TEST(Stage1Train, SameSeedSameWeightsAndAKilledRunResumesExactly) {
+  const std::string cfg = write_config("det");
+  int code = 0;
+  std::string log = cli("train --config " + cfg + " --out " + (dir() / "a").string(), &code);
+  ASSERT_EQ(code, 0) << log;
+  log = cli("train --config " + cfg + " --out " + (dir() / "b").string(), &code);
+  ASSERT_EQ(code, 0) << log;
+  expect_same_tensors((dir() / "a/best.safetensors").string(), (dir() / "b/best.safetensors").string());
+  expect_same_tensors((dir() / "a/checkpoint.safetensors").string(), (dir() / "b/checkpoint.safetensors").string());
+  EXPECT_TRUE(fs::exists(dir() / "a/curves.png"));
+
+  // Killed (SIGKILL) right after step 5: the last checkpoint is at step 3, mid-epoch.
+  const std::string c = (dir() / "c").string();
+  log = cli("train --config " + cfg + " --out " + c, &code, "WMVS_FAULT_KILL_AFTER_STEP=5 ");
+  ASSERT_EQ(code, 128 + SIGKILL) << log;
+  log = cli("train --config " + cfg + " --out " + c, &code);
+  EXPECT_NE(code, 0);
+  EXPECT_NE(log.find("--resume"), std::string::npos) << log;
+  log = cli("train --config " + cfg + " --out " + c + " --resume", &code);
+  ASSERT_EQ(code, 0) << log;
+  expect_same_tensors((dir() / "a/checkpoint.safetensors").string(), c + "/checkpoint.safetensors");
+  expect_same_tensors((dir() / "a/best.safetensors").string(), c + "/best.safetensors");
+  EXPECT_EQ(wm::testing::read_file((dir() / "a/metrics.jsonl").string()), wm::testing::read_file(c + "/metrics.jsonl"));
+  // A finished run resumed again does nothing and changes nothing.
+  const std::string before = wm::testing::read_file(c + "/checkpoint.safetensors");
+  log = cli("train --config " + cfg + " --out " + c + " --resume", &code);
+  EXPECT_EQ(code, 0) << log;
+  EXPECT_NE(log.find("already finished"), std::string::npos) << log;
+  EXPECT_EQ(before, wm::testing::read_file(c + "/checkpoint.safetensors"));
+
+  // Another seed gives other weights.
+  const std::string other = write_config("seed6", [](nlohmann::json& j) { j["train"]["seed"] = 6; });
+  log = cli("train --config " + other + " --out " + (dir() / "d").string(), &code);
+  ASSERT_EQ(code, 0) << log;
+  EXPECT_NE(wm::testing::read_file((dir() / "a/best.safetensors").string()),
+            wm::testing::read_file((dir() / "d/best.safetensors").string()));
+
+  // Evaluation: a report whose baseline numbers match an independent computation from the feature file.
+  const std::string md_log = cli("eval --config " + cfg + " --out " + (dir() / "a").string() + " --split test", &code);
+  ASSERT_EQ(code, 0) << md_log;
+  EXPECT_NE(md_log.find("no change"), std::string::npos);
+  const nlohmann::json r = nlohmann::json::parse(wm::testing::read_file((dir() / "a/eval_test.json").string()));
+  auto reader = data::FeatureDatasetReader::open(features_path());
+  const TrajectorySet test = TrajectorySet::load(*reader, reader->info().split.test, ActionSource::kFiniteDifference);
+  double sum = 0;
+  int64_t n = 0;
+  for (const ModelData& d : test.trajectories)
+    for (int64_t t = 0; t + 1 < d.frames; ++t)
+      if (d.valid[t] && d.valid[t + 1]) {
+        for (int k = 0; k < 4; ++k) sum += std::abs(d.e[(t + 1) * 4 + k] - d.e[t * 4 + k]);
+        ++n;
+      }
+  ASSERT_GT(n, 0);
+  EXPECT_EQ(int64_t(r["next_error_mae"]["samples"]), n);
+  EXPECT_NEAR(double(r["next_error_mae"]["no_change"]["mean"]), sum / double(4 * n), 1e-6);
+  EXPECT_TRUE(fs::exists(dir() / "a/eval_test.md"));
+}
+
+TEST(Stage1Train, BadConfigsAndMismatchedDataAreRefusedWithTheReason) {
+  int code = 0;
+  std::string log = cli("train --config " + write_config("typo", [](nlohmann::json& j) { j["train"]["patiance"] = 3; }), &code);
+  EXPECT_NE(code, 0);
+  EXPECT_NE(log.find("patiance"), std::string::npos) << log;
+  log = cli("train --config " + write_config("bb", [](nlohmann::json& j) { j["data"]["backbone"] = "dinov2_vits14"; }), &code);
+  EXPECT_NE(code, 0);
+  EXPECT_NE(log.find("dinov2_vits14"), std::string::npos) << log;
+  EXPECT_NE(log.find("oriented_gradients"), std::string::npos) << log;
+  log = cli("train --config " + write_config("sigma", [](nlohmann::json& j) { j["data"]["sigma"] = {0.1, 0.1, 0.1, 0.1}; }), &code);
+  EXPECT_NE(code, 0);
+  EXPECT_NE(log.find("σ"), std::string::npos) << log;
+  log = cli("train --config " + write_config("chan", [](nlohmann::json& j) { j["model"]["in_channels"] = 34; }), &code);
+  EXPECT_NE(code, 0);  // not a config key: sizes of the data are not the config's to choose
+  EXPECT_NE(log.find("in_channels"), std::string::npos) << log;
+  log = cli("train --config " + write_config("heads", [](nlohmann::json& j) { j["model"]["heads"] = 3; }), &code);
+  EXPECT_NE(code, 0);
+  EXPECT_NE(log.find("heads"), std::string::npos) << log;
+  log = cli("train --config " + write_config("nofile", [](nlohmann::json& j) { j["data"]["features"] = "/nonexistent/f.h5"; }), &code);
+  EXPECT_NE(code, 0);
+  EXPECT_NE(log.find("/nonexistent/f.h5"), std::string::npos) << log;
+
+  // Resuming with a changed config is refused and leaves the run untouched.
+  const std::string cfg = write_config("resume_a", [](nlohmann::json& j) { j["train"]["max_epochs"] = 1; });
+  const std::string out = (dir() / "r").string();
+  log = cli("train --config " + cfg + " --out " + out, &code);
+  ASSERT_EQ(code, 0) << log;
+  const std::string before = wm::testing::read_file(out + "/checkpoint.safetensors");
+  const std::string changed = write_config("resume_b", [](nlohmann::json& j) {
+    j["train"]["max_epochs"] = 1;
+    j["loss"]["lambda_f"] = 0.0;
+  });
+  log = cli("train --config " + changed + " --out " + out + " --resume", &code);
+  EXPECT_NE(code, 0);
+  EXPECT_NE(log.find("different config"), std::string::npos) << log;
+  EXPECT_EQ(before, wm::testing::read_file(out + "/checkpoint.safetensors"));
+
+  // Weights evaluated against data with another σ / channel map / backbone are refused, naming the field.
+  nlohmann::json stored = {{"backbone", "oriented_gradients_v1(cell=10)"}, {"sigma", {0.1, 0.2, 0.3, 0.4}},
+                           {"channel_map", "00ff"}};
+  nlohmann::json actual = stored;
+  actual["channel_map"] = "0100";
+  try {
+    check_fingerprint(stored, actual, "best.safetensors");
+    ADD_FAILURE() << "a different channel map was accepted";
+  } catch (const std::runtime_error& e) {
+    EXPECT_NE(std::string(e.what()).find("channel_map"), std::string::npos) << e.what();
+  }
+  actual = stored;
+  actual["sigma"] = {0.1, 0.2, 0.3, 0.5};
+  EXPECT_THROW(check_fingerprint(stored, actual, "best.safetensors"), std::runtime_error);
+  EXPECT_NO_THROW(check_fingerprint(stored, stored, "best.safetensors"));
+  // A model-size mismatch between weights and config is refused by eval.
+  const std::string bigger = write_config("resume_c", [](nlohmann::json& j) {
+    j["train"]["max_epochs"] = 1;
+    j["model"]["ff"] = 64;
+  });
+  log = cli("eval --config " + bigger + " --out " + out + " --split val", &code);
+  EXPECT_NE(code, 0);
+  EXPECT_NE(log.find("model sizes"), std::string::npos) << log;
+}
