@@ -129,6 +129,36 @@ TEST(OrientedGradients, RotatingTheImageKeepsTheDescriptor) {
   EXPECT_EQ(better, 0);
 }
 
+TEST(OrientedGradients, OrientationPartTurnsWithTheImageAndKeepsTheHistogram) {
+  // With orientation_weight w: 130-D, unit length, the first 128 entries are √(1 − w²) times the
+  // rotation-invariant descriptor, and the last two, w·(cos φ, sin φ), turn by the image rotation.
+  OrientedGradientOptions o;
+  o.orientation_weight = 0.3;
+  OrientedGradientBackbone plain, oriented(o);
+  EXPECT_NE(plain.identity(), oriented.identity());
+  const cv::Mat img = random_scene(2);
+  DescriptorGrid a, p, b;
+  cv::Mat scratch;
+  describe_frame(oriented, img, a, scratch);
+  describe_frame(plain, img, p, scratch);
+  ASSERT_EQ(a.dim, 130);
+  const double keep = std::sqrt(1 - 0.09);
+  for (int c = 0; c < kCells; c += 37) {
+    double n = 0;
+    for (int d = 0; d < a.dim; ++d) n += double(a.cell(c)[d]) * a.cell(c)[d];
+    EXPECT_NEAR(n, 1.0, 1e-4) << "cell " << c;
+    for (int d = 0; d < 128; ++d) ASSERT_NEAR(a.cell(c)[d], keep * p.cell(c)[d], 1e-6);
+  }
+  const int cell = 15 * kGrid + 16;
+  describe_frame(oriented, warp(img, similarity_about(a.centre(cell), 35.0, 1.0, {0, 0})), b, scratch);
+  const double before = std::atan2(a.cell(cell)[129], a.cell(cell)[128]);
+  const double after = std::atan2(b.cell(cell)[129], b.cell(cell)[128]);
+  // Image y points down: a counter-clockwise rotation on screen is −35° in these angles, or +35°
+  // depending on the warp's convention; the magnitude is what matters.
+  EXPECT_NEAR(std::abs(std::remainder(after - before, 2 * M_PI)), 35.0 * M_PI / 180, 6.0 * M_PI / 180);
+  EXPECT_THROW(OrientedGradientBackbone(OrientedGradientOptions{10, 12, 16, 0.2, 1.0}), std::invalid_argument);
+}
+
 TEST(Matching, RecoversAKnownSimilarity) {
   OrientedGradientBackbone bb;
   const cv::Mat goal = random_scene(3);

@@ -1,11 +1,43 @@
 #include "train/run_config.h"
 
 #include <cmath>
+#include <filesystem>
+#include <fstream>
+#include <set>
 
 namespace wm::train {
 
 const char* action_source_name(ActionSource a) {
   return a == ActionSource::kFiniteDifference ? "finite_difference" : "logged_velocity";
+}
+
+namespace {
+nlohmann::json load_chain(const std::string& path, std::set<std::string>& seen) {
+  const std::string key = std::filesystem::weakly_canonical(path).string();
+  if (!seen.insert(key).second) throw ConfigError(path + ": 'base' chain loops back to this file");
+  std::ifstream in(path);
+  if (!in) throw ConfigError(path + ": cannot open config file");
+  nlohmann::json j;
+  try {
+    j = nlohmann::json::parse(in);
+  } catch (const nlohmann::json::parse_error& e) {
+    throw ConfigError(path + ": not valid JSON: " + e.what());
+  }
+  if (!j.is_object()) throw ConfigError(path + ": the config must be a JSON object");
+  if (!j.contains("base")) return j;
+  if (!j["base"].is_string()) throw ConfigError(path + ": 'base': expected a file name");
+  const std::string base =
+      (std::filesystem::path(path).parent_path() / j["base"].get<std::string>()).lexically_normal().string();
+  nlohmann::json merged = load_chain(base, seen);
+  j.erase("base");
+  merged.merge_patch(j);
+  return merged;
+}
+}  // namespace
+
+nlohmann::json load_config_with_base(const std::string& path) {
+  std::set<std::string> seen;
+  return load_chain(path, seen);
 }
 
 DataConfig read_data_config(ConfigReader& r) {

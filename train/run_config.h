@@ -52,6 +52,11 @@ struct LoopConfig {
   int threads = 0;    // OpenMP threads (0 = the default)
 };
 
+// Reads a stage config file. A config may start from another one: {"base": "stage1.json", ...} (the path
+// relative to this file) takes the base and applies the rest as a JSON merge patch (RFC 7386), so an
+// ablation states only what it changes. Bases may chain; a cycle is an error.
+nlohmann::json load_config_with_base(const std::string& path);
+
 // Reads "data", "optim", "train" and the "model" object of a stage config.
 DataConfig read_data_config(ConfigReader& data);
 OptimConfig read_optim_config(ConfigReader& optim);

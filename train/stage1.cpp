@@ -45,9 +45,8 @@ Stage1Config parse_stage1_config(ConfigReader& root, const nlohmann::json& raw) 
 }
 
 Stage1Config load_stage1_config(const std::string& path) {
-  ConfigReader root = ConfigReader::from_file(path);
-  std::ifstream in(path);
-  const nlohmann::json raw = nlohmann::json::parse(in);
+  const nlohmann::json raw = load_config_with_base(path);
+  ConfigReader root(raw, path);
   return parse_stage1_config(root, raw);
 }
 

@@ -66,16 +66,19 @@ void pool2(const cv::Mat& in, cv::Mat& out) {
 
 OrientedGradientBackbone::OrientedGradientBackbone(OrientedGradientOptions options) : opt_(options) {
   if (!(opt_.cell > 0) || !(opt_.orientation_sigma > 0) || opt_.orientation_channels < 8 ||
-      opt_.orientation_channels > kMaxChannels || !(opt_.clip > 0 && opt_.clip <= 1))
+      opt_.orientation_channels > kMaxChannels || !(opt_.clip > 0 && opt_.clip <= 1) ||
+      !(opt_.orientation_weight >= 0 && opt_.orientation_weight < 1))
     throw std::invalid_argument(
         "oriented_gradients: cell and orientation_sigma must be > 0, "
-        "orientation_channels in [8, 32], clip in (0, 1]");
+        "orientation_channels in [8, 32], clip in (0, 1], orientation_weight in [0, 1)");
 }
 
 std::string OrientedGradientBackbone::identity() const {
   std::ostringstream s;
   s << "oriented_gradients_v1(cell=" << opt_.cell << ",orientation_sigma=" << opt_.orientation_sigma
-    << ",channels=" << opt_.orientation_channels << ",clip=" << opt_.clip << ")";
+    << ",channels=" << opt_.orientation_channels << ",clip=" << opt_.clip;
+  if (opt_.orientation_weight > 0) s << ",orientation_weight=" << opt_.orientation_weight;
+  s << ")";
   return s.str();
 }
 
@@ -177,11 +180,17 @@ void OrientedGradientBackbone::describe(const nn::RgbView& rgb, float* out) {
           }
         }
       // SIFT normalization: unit length, clip dominant entries, unit length again.
+      const int H = kHistCells * kHistCells * kBins;
       for (int pass = 0; pass < 2; ++pass) {
         double n2 = 0;
-        for (int k = 0; k < D; ++k) n2 += double(d[k]) * d[k];
+        for (int k = 0; k < H; ++k) n2 += double(d[k]) * d[k];
         float inv = n2 > 1e-20 ? float(1.0 / std::sqrt(n2)) : 0.f;
-        for (int k = 0; k < D; ++k) d[k] = pass == 0 ? std::min(d[k] * inv, float(opt_.clip)) : d[k] * inv;
+        for (int k = 0; k < H; ++k) d[k] = pass == 0 ? std::min(d[k] * inv, float(opt_.clip)) : d[k] * inv;
+      }
+      if (D > H) {
+        const float w = float(opt_.orientation_weight), keep = float(std::sqrt(1.0 - double(w) * w));
+        for (int k = 0; k < H; ++k) d[k] *= keep;
+        d[H] = w * c, d[H + 1] = w * s;
       }
     }
   });

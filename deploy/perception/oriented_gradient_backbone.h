@@ -23,12 +23,18 @@ struct OrientedGradientOptions {
   double orientation_sigma = 12.0;  // px at 640×480: Gaussian window that fixes φ
   int orientation_channels = 16;    // angle bins of the channel maps (22.5°)
   double clip = 0.2;                // SIFT clipping of normalized histogram entries
+  // w > 0 appends w·(cos φ, sin φ) of the cell's dominant orientation to the unit histogram, scaled by
+  // √(1 − w²) so the descriptor stays unit length. The histogram is rotation-invariant; this part is not:
+  // a model reading the descriptors (the world model's adapter, through the channel map) can then see
+  // in-plane rotation, as it can with DINOv2's features, while matching changes little for small w
+  // (cosine similarity moves by at most 2w² between opposite orientations).
+  double orientation_weight = 0.0;
 };
 
 class OrientedGradientBackbone final : public nn::Backbone {
  public:
   explicit OrientedGradientBackbone(OrientedGradientOptions options = {});
-  int dim() const override { return 4 * 4 * 8; }
+  int dim() const override { return 4 * 4 * 8 + (opt_.orientation_weight > 0 ? 2 : 0); }
   std::string identity() const override;
   void describe(const nn::RgbView& rgb, float* out) override;
   bool accepts_any_size() const override { return true; }

@@ -11,6 +11,7 @@ BackboneConfig parse_backbone_config(ConfigReader& r) {
   if (c.type == "oriented_gradients") {
     c.cell = r.number_in("cell", 2.0, 64.0, c.cell);
     c.orientation_sigma = r.number_in("orientation_sigma", 1.0, 128.0, c.orientation_sigma);
+    c.orientation_weight = r.number_in("orientation_weight", 0.0, 0.9, c.orientation_weight);
   } else {
     c.weights = r.string("weights");
     c.interpolation = r.choice("interpolation", {"original", "huggingface"}, c.interpolation);
@@ -24,6 +25,7 @@ std::unique_ptr<nn::Backbone> make_backbone(const BackboneConfig& c) {
     OrientedGradientOptions o;
     o.cell = c.cell;
     o.orientation_sigma = c.orientation_sigma;
+    o.orientation_weight = c.orientation_weight;
     return std::make_unique<OrientedGradientBackbone>(o);
   }
   nn::Dinov2Options o;

@@ -14,6 +14,7 @@ struct BackboneConfig {
   std::string type = "oriented_gradients";  // or "dinov2_vits14"
   // oriented_gradients
   double cell = 10.0, orientation_sigma = 12.0;
+  double orientation_weight = 0.0;  // see OrientedGradientOptions
   // dinov2_vits14: a safetensors file (Hugging Face facebook/dinov2-small or original layout)
   std::string weights;
   std::string interpolation = "original";  // position-embedding resampling: "original" or "huggingface"

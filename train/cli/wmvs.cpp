@@ -272,7 +272,7 @@ int cmd_label(int argc, char** argv) {
 }
 
 int config_stage(const std::string& path) {
-  wm::ConfigReader root = wm::ConfigReader::from_file(path);
+  wm::ConfigReader root(wm::train::load_config_with_base(path), path);
   return int(root.integer_in("stage", 1, 2));
 }
 
