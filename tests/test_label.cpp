@@ -92,9 +92,9 @@ TEST(Label, WritesTheDocumentedLayout) {
   ASSERT_EQ(f->size(), raw->size());
   EXPECT_TRUE(info.has_sigma);
   for (double s : info.sigma) EXPECT_GT(s, 0.0);
-  EXPECT_EQ(info.backbone_dim, 128);
+  EXPECT_EQ(info.backbone_dim, 130);
   EXPECT_NE(info.backbone.find("oriented_gradients"), std::string::npos);
-  EXPECT_EQ(info.channel_map.components.size(), size_t(32 * 128));
+  EXPECT_EQ(info.channel_map.components.size(), size_t(32 * 130));
   EXPECT_EQ(info.split.train, raw->info().split.train);
   int64_t frames = 0, valid = 0;
   for (int64_t i = 0; i < f->size(); ++i) {
