@@ -28,11 +28,16 @@ const std::string kSource = WMVS_SOURCE_DIR;
 fs::path dir() {
   static const fs::path d = [] {
     fs::path p = fs::temp_directory_path() / "wmvs_test_stage1";
-    fs::remove_all(p);
     fs::create_directories(p);
     return p;
   }();
   return d;
+}
+
+// A run directory of this test, emptied first.
+std::string fresh(const std::string& name) {
+  fs::remove_all(dir() / name);
+  return (dir() / name).string();
 }
 
 std::string cli(const std::string& args, int* code, const std::string& env = "") {
@@ -40,10 +45,15 @@ std::string cli(const std::string& args, int* code, const std::string& env = "")
 }
 
 // The tiny raw dataset, collected and labeled once. The raw file is then moved away: training must not
-// need it (it holds the simulator's ground truth; the feature file holds none).
+// need it (it holds the simulator's ground truth; the feature file holds none). ctest runs every test in
+// its own process, so the fixture is kept on disk and reused while it is newer than this executable.
 const std::string& features_path() {
   static const std::string p = [] {
-    const std::string raw = (dir() / "raw.h5").string(), out = (dir() / "features.h5").string();
+    const fs::path fixture = dir() / "fixture", stamp = fixture / "complete";
+    const std::string raw = (fixture / "raw.h5").string(), out = (fixture / "features.h5").string();
+    if (fs::exists(stamp) && fs::last_write_time(stamp) > fs::last_write_time("/proc/self/exe")) return out;
+    fs::remove_all(fixture);
+    fs::create_directories(fixture);
     const train::CollectConfig cfg = train::load_collect_config(kSource + "/configs/collect/tiny.json");
     data::DatasetInfo info;
     info.source = "simulator";
@@ -58,7 +68,8 @@ const std::string& features_path() {
     w->close();
     EXPECT_TRUE(data::label_dataset(data::load_label_config(kSource + "/configs/label/tiny.json"), raw, out, false,
                                     stop, {}));
-    fs::rename(raw, dir() / "raw_moved_away.h5");
+    fs::rename(raw, fixture / "raw_moved_away.h5");
+    std::ofstream(stamp) << "ok\n";
     return out;
   }();
   return p;
@@ -271,16 +282,16 @@ TEST(Stage1Inputs, PoisonedDiagnosticsAndGroundTruthNeverReachTheLoss) {
 TEST(Stage1Train, SameSeedSameWeightsAndAKilledRunResumesExactly) {
   const std::string cfg = write_config("det");
   int code = 0;
-  std::string log = cli("train --config " + cfg + " --out " + (dir() / "a").string(), &code);
+  std::string log = cli("train --config " + cfg + " --out " + fresh("a"), &code);
   ASSERT_EQ(code, 0) << log;
-  log = cli("train --config " + cfg + " --out " + (dir() / "b").string(), &code);
+  log = cli("train --config " + cfg + " --out " + fresh("b"), &code);
   ASSERT_EQ(code, 0) << log;
   expect_same_tensors((dir() / "a/best.safetensors").string(), (dir() / "b/best.safetensors").string());
   expect_same_tensors((dir() / "a/checkpoint.safetensors").string(), (dir() / "b/checkpoint.safetensors").string());
   EXPECT_TRUE(fs::exists(dir() / "a/curves.png"));
 
   // Killed (SIGKILL) right after step 5: the last checkpoint is at step 3, mid-epoch.
-  const std::string c = (dir() / "c").string();
+  const std::string c = fresh("c");
   log = cli("train --config " + cfg + " --out " + c, &code, "WMVS_FAULT_KILL_AFTER_STEP=5 ");
   ASSERT_EQ(code, 128 + SIGKILL) << log;
   log = cli("train --config " + cfg + " --out " + c, &code);
@@ -300,7 +311,7 @@ TEST(Stage1Train, SameSeedSameWeightsAndAKilledRunResumesExactly) {
 
   // Another seed gives other weights.
   const std::string other = write_config("seed6", [](nlohmann::json& j) { j["train"]["seed"] = 6; });
-  log = cli("train --config " + other + " --out " + (dir() / "d").string(), &code);
+  log = cli("train --config " + other + " --out " + fresh("d"), &code);
   ASSERT_EQ(code, 0) << log;
   EXPECT_NE(wm::testing::read_file((dir() / "a/best.safetensors").string()),
             wm::testing::read_file((dir() / "d/best.safetensors").string()));
@@ -350,7 +361,7 @@ TEST(Stage1Train, BadConfigsAndMismatchedDataAreRefusedWithTheReason) {
 
   // Resuming with a changed config is refused and leaves the run untouched.
   const std::string cfg = write_config("resume_a", [](nlohmann::json& j) { j["train"]["max_epochs"] = 1; });
-  const std::string out = (dir() / "r").string();
+  const std::string out = fresh("r");
   log = cli("train --config " + cfg + " --out " + out, &code);
   ASSERT_EQ(code, 0) << log;
   const std::string before = wm::testing::read_file(out + "/checkpoint.safetensors");

@@ -76,8 +76,8 @@ void write_line_plot(const std::string& path, const std::vector<Series>& series,
       prev = p, have = true;
     }
     const int ly = top + 18 + 18 * int(k);
-    cv::line(img, {left + w - 210, ly - 4}, {left + w - 185, ly - 4}, color, 2, cv::LINE_AA);
-    cv::putText(img, s.name, {left + w - 178, ly}, font, 0.42, cv::Scalar(0, 0, 0), 1, cv::LINE_AA);
+    cv::line(img, {left + w - 310, ly - 4}, {left + w - 285, ly - 4}, color, 2, cv::LINE_AA);
+    cv::putText(img, s.name, {left + w - 278, ly}, font, 0.42, cv::Scalar(0, 0, 0), 1, cv::LINE_AA);
   }
   std::vector<uchar> png;
   if (!cv::imencode(".png", img, png)) throw std::runtime_error(path + ": PNG encoding failed");
