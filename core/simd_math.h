@@ -61,4 +61,16 @@ inline double tanh(double x) { return std::tanh(x); }
 inline float sigmoid(float x) { return 1.0f / (1.0f + exp(-x)); }
 inline double sigmoid(double x) { return 1.0 / (1.0 + std::exp(-x)); }
 
+// Exact GELU x·Φ(x) and its derivative Φ(x) + x·φ(x), shared by the gelu op and the fused GroupNorm+GELU
+// so that both give the same values.
+template <class T>
+inline T gelu(T x) {
+  return T(0.5) * x * (T(1) + erf(x * T(0.70710678118654752440)));
+}
+template <class T>
+inline T gelu_grad(T x) {
+  const T cdf = T(0.5) * (T(1) + erf(x * T(0.70710678118654752440)));
+  return cdf + x * T(0.39894228040143267794) * exp(T(-0.5) * x * x);
+}
+
 }  // namespace wm::simd

@@ -38,6 +38,9 @@ GroupNorm::GroupNorm(int groups_, int64_t channels, double eps_, bool affine) : 
 }
 
 Tensor GroupNorm::forward(const Tensor& x) const { return group_norm(x, groups, weight, bias, eps); }
+Tensor GroupNorm::forward_gelu(const Tensor& x) const {
+  return group_norm_gelu(x, groups, weight, bias, eps);
+}
 
 Conv2d::Conv2d(int64_t in, int64_t out, int kernel, Rng& rng, int stride_, int padding_, int groups_,
                bool with_bias)

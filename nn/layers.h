@@ -29,6 +29,8 @@ class GroupNorm : public Module {
  public:
   GroupNorm(int groups, int64_t channels, double eps = 1e-5, bool affine = true);
   Tensor forward(const Tensor& x) const;  // x (N,C,*)
+  // gelu(forward(x)) as one fused op (core/ops/group_norm.h): same values, less memory traffic.
+  Tensor forward_gelu(const Tensor& x) const;
   int groups;
   double eps;
   Tensor weight, bias;

@@ -83,7 +83,7 @@ Tensor VisualAdapter::forward(const Tensor& x) const {
   // residual branch trains.
   Tensor anchor = matmul(adaptive_avg_pool2d(x, cfg.pool, cfg.pool).flatten(1), anchor_proj);  // (N,D)
   Tensor h = x;
-  for (size_t i = 0; i < dw.size(); ++i) h = gelu(gn[i]->forward(pw[i]->forward(dw[i]->forward(h))));
+  for (size_t i = 0; i < dw.size(); ++i) h = gn[i]->forward_gelu(pw[i]->forward(dw[i]->forward(h)));
   Tensor residual = proj->forward(h.flatten(1));  // (N,D)
   return norm->forward(add(anchor, residual));
 }

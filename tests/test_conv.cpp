@@ -1,6 +1,6 @@
-// Convolution, adaptive average pooling and group norm: gradient checks of every path, float32 forward and
-// backward against naive reference loops at the visual adapter's real shapes, fast path vs general path,
-// non-contiguous inputs, thread-count determinism and error messages.
+// Convolution, adaptive average pooling and group norm (alone and fused with GELU): gradient checks of every
+// path, float32 forward and backward against naive reference loops at the visual adapter's real shapes, fast
+// path vs general path, non-contiguous inputs, thread-count determinism and error messages.
 #include <gtest/gtest.h>
 #include <omp.h>
 
@@ -11,6 +11,7 @@
 
 #include "core/autograd.h"
 #include "core/ops/conv.h"
+#include "core/ops/elementwise.h"
 #include "core/ops/group_norm.h"
 #include "core/ops/pool.h"
 #include "gradcheck.h"
@@ -276,6 +277,44 @@ TEST(GroupNorm, MatchesDefinitionAtAdapterShape) {
   EXPECT_TRUE(close_to(vec(x.grad()), rdx, 2e-5, "dx"));
   EXPECT_TRUE(close_to(vec(w.grad()), rdw, 2e-5, "dweight"));
   EXPECT_TRUE(close_to(vec(b.grad()), rdb, 2e-5, "dbias"));
+}
+
+TEST(GroupNormGelu, Gradients) {
+  Tensor x = leaf({2, 6, 3, 2}, 120), w = leaf({6}, 121), b = leaf({6}, 122);
+  EXPECT_TRUE(gradcheck([&] { return group_norm_gelu(x, 3, w, b); }, {x, w, b}));
+  EXPECT_TRUE(gradcheck([&] { return group_norm_gelu(x, 3, Tensor(), Tensor()); }, {x}));
+  EXPECT_TRUE(gradcheck([&] { return group_norm_gelu(x, 1, Tensor(), b, 1e-3); }, {x, b}));
+  Tensor xl = leaf({2, 3, 6}, 123);
+  EXPECT_TRUE(gradcheck([&] { return group_norm_gelu(xl.transpose(1, 2), 2, w, b); }, {xl, w, b}));
+  // Inside a chain, so that the intermediate gradients start without a buffer (the backward writes
+  // instead of adding): dw conv -> pw conv -> GN+GELU -> strided dw conv.
+  Tensor xc = leaf({2, 3, 6, 6}, 124), wd = leaf({3, 1, 3, 3}, 125), wp = leaf({4, 3, 1, 1}, 126);
+  Tensor wd2 = leaf({4, 1, 3, 3}, 127), g4 = leaf({4}, 128), b4 = leaf({4}, 129);
+  EXPECT_TRUE(gradcheck(
+      [&] {
+        Tensor h = conv2d(conv2d(xc, wd, Tensor(), 1, 1, 3), wp, Tensor());
+        return conv2d(group_norm_gelu(h, 2, g4, b4), wd2, Tensor(), 2, 1, 4);
+      },
+      {xc, wd, wp, wd2, g4, b4}));
+}
+
+TEST(GroupNormGelu, MatchesUnfusedAtAdapterShape) {
+  // The fused op against group_norm followed by gelu, float32, the adapter's first stage at N = 3.
+  const int64_t N = 3, C = 64, G = 8;
+  auto run = [&](bool fused, std::vector<std::vector<double>>& out) {
+    Tensor x = randf({N, C, 32, 32}, 130, 2.0), w = randf({C}, 131), b = randf({C}, 132);
+    x.set_requires_grad(true), w.set_requires_grad(true), b.set_requires_grad(true);
+    Tensor y = fused ? group_norm_gelu(x, G, w, b) : gelu(group_norm(x, G, w, b));
+    y.backward(randf(y.shape(), 133));
+    out = {vec(y), vec(x.grad()), vec(w.grad()), vec(b.grad())};
+  };
+  std::vector<std::vector<double>> f, u;
+  run(true, f);
+  run(false, u);
+  EXPECT_EQ(f[0], u[0]);  // the same float expressions in the same order
+  EXPECT_TRUE(close_to(f[1], u[1], 1e-5, "dx"));
+  EXPECT_TRUE(close_to(f[2], u[2], 1e-5, "dweight"));
+  EXPECT_TRUE(close_to(f[3], u[3], 1e-5, "dbias"));
 }
 
 // --------------------------------------------------------------- float32 at the adapter's real shapes

@@ -170,14 +170,15 @@ void conv_forward(const T* x, const T* w, const T* b, T* y, const ConvGeom& g) {
   });
 }
 
-// gy (N,C_out,Ho,Wo) -> dx (N,C_in,H,W) +=, dw (C_out,K) +=, db (C_out) +=; each output may be null
-// (not needed), and x / w may be null when dw / dx is not needed.
+// gy (N,C_out,Ho,Wo) -> dx (N,C_in,H,W) += (= when `fresh`: dx holds no gradient yet, and skipping its
+// zero fill saves a pass over an activation-sized buffer), dw (C_out,K) +=, db (C_out) +=; each output
+// may be null (not needed), and x / w may be null when dw / dx is not needed.
 //   dw_gᵀ += col_g (K, Ho·Wo) · gy_gᵀ,   dcol_g = w_gᵀ · gy_g,   dx += col2im(dcol)
 // The weight gradient is accumulated transposed, (K, C_out/groups) per group: the GEMM's register tile
 // is 14 rows by 32 columns, and for the adapter's pw 33->64 layer (K = 33) the untransposed product
 // would have 33 columns, i.e. a second, almost empty column panel (measured 1.35x slower).
 template <class T>
-void conv_backward(const T* x, const T* w, const T* gy, T* dx, T* dw, T* db, const ConvGeom& g) {
+void conv_backward(const T* x, const T* w, const T* gy, T* dx, bool fresh, T* dw, T* db, const ConvGeom& g) {
   const int64_t K = g.K(), HWo = g.HWo(), cog = g.cout_g(), CK = g.groups * K;
   const bool direct = g.pointwise();
   const int64_t chunks = chunk_count(g.N);
@@ -222,8 +223,11 @@ void conv_backward(const T* x, const T* w, const T* gy, T* dx, T* dw, T* db, con
           T* dst = direct ? dxn : dcol;
           for (int64_t gr = 0; gr < g.groups; ++gr)
             gemm::gemm<T>(K, HWo, cog, 1, w + gr * cog * K, 1, K, gyn + gr * cog * HWo, HWo, 1,
-                          direct ? 1 : 0, dst + gr * K * HWo, HWo, 1);
-          if (!direct) col2im_add(dcol, dxn, g);
+                          direct && !fresh ? 1 : 0, dst + gr * K * HWo, HWo, 1);
+          if (!direct) {
+            if (fresh) std::fill(dxn, dxn + g.C_in * g.HW(), T(0));  // the sample's share, still in cache
+            col2im_add(dcol, dxn, g);
+          }
         }
       }
     }
@@ -347,9 +351,9 @@ void dw_param_grad_plane(const T* xq, const T* gq, T* part, const DwGeom& p) {
   part[5] += a5, part[6] += a6, part[7] += a7, part[8] += a8, part[9] += a9;
 }
 
-// gq, k (3,3) -> dx plane (H,W) +=. tmp: scratch of 2·plane elements (stride 2 only).
+// gq, k (3,3) -> dx plane (H,W) += (= when `fresh`). tmp: scratch of 2·plane elements (stride 2 only).
 template <int S, class T>
-void dw_input_grad_plane(const T* gq, const T* k, T* tmp, T* dx, const DwGeom& p) {
+void dw_input_grad_plane(const T* gq, const T* k, T* tmp, T* dx, bool fresh, const DwGeom& p) {
   const int64_t W = p.W, Q = p.Q;
   const T k0 = k[0], k1 = k[1], k2 = k[2], k3 = k[3], k4 = k[4], k5 = k[5], k6 = k[6], k7 = k[7], k8 = k[8];
   if constexpr (S == 1) {
@@ -357,10 +361,17 @@ void dw_input_grad_plane(const T* gq, const T* k, T* tmp, T* dx, const DwGeom& p
     for (int64_t ih = 0; ih < p.H; ++ih) {
       const T *q0 = gq + (ih + 2) * Q, *q1 = q0 - Q, *q2 = q1 - Q;  // kh = 0, 1, 2
       T* out = dx + ih * W;
-      WM_SIMD
-      for (int64_t iw = 0; iw < W; ++iw)
-        out[iw] += k0 * q0[iw + 2] + k1 * q0[iw + 1] + k2 * q0[iw] + k3 * q1[iw + 2] + k4 * q1[iw + 1] +
-                   k5 * q1[iw] + k6 * q2[iw + 2] + k7 * q2[iw + 1] + k8 * q2[iw];
+      auto v = [&](int64_t iw) {
+        return k0 * q0[iw + 2] + k1 * q0[iw + 1] + k2 * q0[iw] + k3 * q1[iw + 2] + k4 * q1[iw + 1] +
+               k5 * q1[iw] + k6 * q2[iw + 2] + k7 * q2[iw + 1] + k8 * q2[iw];
+      };
+      if (fresh) {
+        WM_SIMD
+        for (int64_t iw = 0; iw < W; ++iw) out[iw] = v(iw);
+      } else {
+        WM_SIMD
+        for (int64_t iw = 0; iw < W; ++iw) out[iw] += v(iw);
+      }
     }
   } else {
     // By phase: padded input row r = ih + 1 = 2a + pr and column j = iw + 1 = 2b + pc get taps with
@@ -381,8 +392,13 @@ void dw_input_grad_plane(const T* gq, const T* k, T* tmp, T* dx, const DwGeom& p
       const int64_t r = ih + 1;
       const T* src = (r % 2 ? d1 : d0) + (r / 2) * 2 * Q + 1;
       T* out = dx + ih * W;
-      WM_SIMD
-      for (int64_t iw = 0; iw < W; ++iw) out[iw] += src[iw];
+      if (fresh) {
+        WM_SIMD
+        for (int64_t iw = 0; iw < W; ++iw) out[iw] = src[iw];
+      } else {
+        WM_SIMD
+        for (int64_t iw = 0; iw < W; ++iw) out[iw] += src[iw];
+      }
     }
   }
 }
@@ -407,13 +423,13 @@ void dw_forward(const T* x, const T* w, const T* b, T* y, const ConvGeom& g) {
   });
 }
 
-// gy (N,C,Ho,Wo) -> dx (N,C,H,W) +=, dw (C,1,3,3) +=, db (C) +=, each optional. A task is a chunk of
-// samples (times a block of channels when there are fewer chunks than threads) and walks its planes in
-// memory order: sample-major, so that consecutive planes are adjacent and the hardware prefetcher keeps
+// gy (N,C,Ho,Wo) -> dx (N,C,H,W) += (= when `fresh`), dw (C,1,3,3) +=, db (C) +=, each optional. A task is a
+// chunk of samples (times a block of channels when there are fewer chunks than threads) and walks its planes
+// in memory order: sample-major, so that consecutive planes are adjacent and the hardware prefetcher keeps
 // streaming (a channel-major walk jumps C·H·W elements, a new page, every plane). The dw/db partial of
 // each (chunk, channel) sums its planes in sample order whatever the channel blocking.
 template <int S, class T>
-void dw_backward(const T* x, const T* w, const T* gy, T* dx, T* dw, T* db, const ConvGeom& g) {
+void dw_backward(const T* x, const T* w, const T* gy, T* dx, bool fresh, T* dw, T* db, const ConvGeom& g) {
   const DwGeom p = dw_geom(g);
   const int64_t C = g.C_in, chunks = chunk_count(g.N);
   const int64_t cblocks = std::clamp<int64_t>((2 * max_threads() + chunks - 1) / chunks, 1, C);
@@ -440,7 +456,7 @@ void dw_backward(const T* x, const T* w, const T* gy, T* dx, T* dw, T* db, const
           dw_pack_gy(gy + plane * g.HWo(), gq, p);
           if (dw) dw_pack_x(x + plane * g.HW(), xq, p);
           if (params) dw_param_grad_plane<S>(dw ? xq : nullptr, gq, pp + (ch * C + c) * kPitch, p);
-          if (dx) dw_input_grad_plane<S>(gq, w + c * 9, tmp, dx + plane * g.HW(), p);
+          if (dx) dw_input_grad_plane<S>(gq, w + c * 9, tmp, dx + plane * g.HW(), fresh, p);
         }
       }
     }
@@ -467,7 +483,8 @@ struct Conv2dNode : Node {
   const char* name() const override { return "conv2d"; }
   void backward(const Tensor& gy) override {
     const Tensor &xin = inputs[0], &win = inputs[1], &bin = inputs[2];
-    Tensor dx = xin.requires_grad() ? grad_buffer(xin) : Tensor();
+    bool fresh = false;
+    Tensor dx = xin.requires_grad() ? grad_target(xin, fresh) : Tensor();
     Tensor dw = win.requires_grad() ? grad_buffer(win) : Tensor();
     Tensor db = bin.defined() && bin.requires_grad() ? grad_buffer(bin) : Tensor();
     if (!dx.defined() && !dw.defined() && !db.defined()) return;
@@ -479,11 +496,11 @@ struct Conv2dNode : Node {
       const T* wp = w.defined() ? w.data<T>() : nullptr;
       assert((!dxp || wp) && (!dwp || xp));
       if (g.depthwise3x3() && g.sh == 1)
-        dw_backward<1, T>(xp, wp, gy.data<T>(), dxp, dwp, dbp, g);
+        dw_backward<1, T>(xp, wp, gy.data<T>(), dxp, fresh, dwp, dbp, g);
       else if (g.depthwise3x3())
-        dw_backward<2, T>(xp, wp, gy.data<T>(), dxp, dwp, dbp, g);
+        dw_backward<2, T>(xp, wp, gy.data<T>(), dxp, fresh, dwp, dbp, g);
       else
-        conv_backward<T>(xp, wp, gy.data<T>(), dxp, dwp, dbp, g);
+        conv_backward<T>(xp, wp, gy.data<T>(), dxp, fresh, dwp, dbp, g);
     });
   }
 };

@@ -12,9 +12,6 @@ namespace wm {
 
 namespace {
 
-constexpr double kInvSqrt2 = 0.70710678118654752440;
-constexpr double kInvSqrt2Pi = 0.39894228040143267794;
-
 // ------------------------------------------------------------------------------------------- unary
 
 // Each functor: f(x) and df(x, y) = dy/dx given the input x and the output y, and which of the two
@@ -132,12 +129,11 @@ struct GeluF {
   static constexpr bool kUsesX = true, kUsesY = false;  // what df reads: backward saves only that
   template <class T>
   static T f(T x) {
-    return T(0.5) * x * (T(1) + simd::erf(x * T(kInvSqrt2)));
+    return simd::gelu(x);
   }
   template <class T>
   static T df(T x, T) {
-    T cdf = T(0.5) * (T(1) + simd::erf(x * T(kInvSqrt2)));
-    return cdf + x * T(kInvSqrt2Pi) * simd::exp(T(-0.5) * x * x);
+    return simd::gelu_grad(x);
   }
 };
 
