@@ -3,6 +3,7 @@
 #include "core/ops/elementwise.h"
 
 #include <cmath>
+#include <type_traits>
 
 #include "core/autograd.h"
 #include "core/simd_math.h"
@@ -222,7 +223,9 @@ struct UnaryNode : Node {
       T* dp = gin.data<T>();
       int64_t n = g.numel();
       parallel_for(n, 8 * n, [&](int64_t b, int64_t e) {
-        if (fresh) {
+        if constexpr (std::is_same_v<F, GeluF>) {
+          simd::gelu_grad(xp + b, gp + b, dp + b, e - b, !fresh);  // float: the table kernel
+        } else if (fresh) {
           WM_SIMD
           for (int64_t i = b; i < e; ++i)
             dp[i] = gp[i] * fn.template df<T>(F::kUsesX ? xp[i] : T(0), F::kUsesY ? yp[i] : T(0));
@@ -249,8 +252,12 @@ Tensor unary(const Tensor& x_in, F fn) {
     T* yp = y.data<T>();
     int64_t n = x.numel();
     parallel_for(n, 8 * n, [&](int64_t b, int64_t e) {
-      WM_SIMD
-      for (int64_t i = b; i < e; ++i) yp[i] = fn.template f<T>(xp[i]);
+      if constexpr (std::is_same_v<F, GeluF>) {
+        simd::gelu(xp + b, yp + b, e - b);  // float: the table kernel
+      } else {
+        WM_SIMD
+        for (int64_t i = b; i < e; ++i) yp[i] = fn.template f<T>(xp[i]);
+      }
     });
   });
   if (auto* node = record<UnaryNode<F>>(y, {x_in}, fn)) {

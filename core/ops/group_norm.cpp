@@ -53,13 +53,10 @@ void gn_forward(const T* x, const T* w, const T* b, T* y, T* mean, T* rstd, cons
         const T shift = (b ? b[c0 + cc] : T(0)) - mu * a;
         const T* xr = xg + cc * S;
         T* yr = y + t * M + cc * S;
-        if constexpr (Gelu) {
-          WM_SIMD
-          for (int64_t i = 0; i < S; ++i) yr[i] = simd::gelu(xr[i] * a + shift);
-        } else {
-          WM_SIMD
-          for (int64_t i = 0; i < S; ++i) yr[i] = xr[i] * a + shift;
-        }
+        WM_SIMD
+        for (int64_t i = 0; i < S; ++i) yr[i] = xr[i] * a + shift;
+        // In place while the row is in L1; the same two steps as group_norm followed by gelu.
+        if constexpr (Gelu) simd::gelu(yr, yr, S);
       }
     }
   });
@@ -93,7 +90,8 @@ void gn_backward(const T* x, const T* w, const T* b, const T* mean, const T* rst
           const T *gr = gy + t * M + cc * S, *xr = x + t * M + cc * S;
           T* pr = pre + cc * S;
           WM_SIMD
-          for (int64_t i = 0; i < S; ++i) pr[i] = gr[i] * simd::gelu_grad(xr[i] * a + shift);
+          for (int64_t i = 0; i < S; ++i) pr[i] = xr[i] * a + shift;
+          simd::gelu_grad(pr, gr, pr, S, false);
         }
         gt = pre;
       }

@@ -1,6 +1,7 @@
 // Forward + backward timing of the visual adapter's layer stack in float32, one Markdown table row per
-// layer: input (N,33,32,32) -> dw3x3(33) -> pw 33->64 -> GN(8,64) -> GELU -> dw3x3/2(64) -> pw 64->128
-// -> GN -> GELU -> dw3x3/2(128) -> pw 128->128 -> GN -> GELU, plus the 32x32 -> 8x8 adaptive pool.
+// layer: input (N,33,32,32) -> dw3x3(33) -> pw 33->64 -> GN(8,64)+GELU -> dw3x3/2(64) -> pw 64->128
+// -> GN+GELU -> dw3x3/2(128) -> pw 128->128 -> GN+GELU, plus the 32x32 -> 8x8 adaptive pool. GN+GELU is
+// the fused group_norm_gelu the adapter runs.
 // Each layer runs on its own leaf inputs (the first layer's input is data and needs no gradient), so a
 // row is that op's forward (with graph recording) and its backward alone. Median over --reps runs after
 // a warm-up. "backward" is y.backward(gy) as training runs it (including the engine seeding y's gradient
@@ -21,7 +22,6 @@
 #include "core/autograd.h"
 #include "core/memory.h"
 #include "core/ops/conv.h"
-#include "core/ops/elementwise.h"
 #include "core/ops/group_norm.h"
 #include "core/ops/pool.h"
 
@@ -65,16 +65,13 @@ Layer conv_layer(const std::string& name, Shape in, int64_t c_out, int k, int st
   return l;
 }
 
-Layer gn_layer(Shape in) {
-  return Layer{"GN(8," + std::to_string(in[1]) + ")",
-               in,
-               true,
-               {{in[1]}, {in[1]}},
-               [](const Tensor& x, const std::vector<Tensor>& p) { return group_norm(x, 8, p[0], p[1]); }};
-}
-
-Layer gelu_layer(Shape in) {
-  return Layer{"GELU", in, true, {}, [](const Tensor& x, const std::vector<Tensor>&) { return gelu(x); }};
+Layer gn_gelu_layer(Shape in) {
+  return Layer{
+      "GN(8," + std::to_string(in[1]) + ")+GELU",
+      in,
+      true,
+      {{in[1]}, {in[1]}},
+      [](const Tensor& x, const std::vector<Tensor>& p) { return group_norm_gelu(x, 8, p[0], p[1]); }};
 }
 
 }  // namespace
@@ -104,16 +101,13 @@ int main(int argc, char** argv) {
   std::vector<Layer> layers = {
       conv_layer("dw3x3(33)", {n, 33, 32, 32}, 33, 3, 1, 1, 33, /*input_grad=*/false),
       conv_layer("pw 33->64", {n, 33, 32, 32}, 64, 1, 1, 0, 1, true),
-      gn_layer({n, 64, 32, 32}),
-      gelu_layer({n, 64, 32, 32}),
+      gn_gelu_layer({n, 64, 32, 32}),
       conv_layer("dw3x3/2(64)", {n, 64, 32, 32}, 64, 3, 2, 1, 64, true),
       conv_layer("pw 64->128", {n, 64, 16, 16}, 128, 1, 1, 0, 1, true),
-      gn_layer({n, 128, 16, 16}),
-      gelu_layer({n, 128, 16, 16}),
+      gn_gelu_layer({n, 128, 16, 16}),
       conv_layer("dw3x3/2(128)", {n, 128, 16, 16}, 128, 3, 2, 1, 128, true),
       conv_layer("pw 128->128", {n, 128, 8, 8}, 128, 1, 1, 0, 1, true),
-      gn_layer({n, 128, 8, 8}),
-      gelu_layer({n, 128, 8, 8}),
+      gn_gelu_layer({n, 128, 8, 8}),
       Layer{"adaptive_avg_pool2d 32->8",
             {n, 33, 32, 32},
             true,
