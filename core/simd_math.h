@@ -215,6 +215,33 @@ inline __m512 gelu_side(__m512 x, __m512 v) {
 }  // namespace detail
 #endif
 
+// Tensors far larger than the caches (the adapter's 32x32 activations are 0.2 GB) are written with
+// non-temporal stores: a normal store first reads the line it overwrites, a third of the traffic of an
+// elementwise pass. Below this many bytes the output is better left in cache for its consumer.
+constexpr int64_t kStreamBytes = int64_t(16) << 20;
+
+// dst[i] = src[i] for i < n, bypassing the caches where dst is 64-byte aligned (else a plain copy). The
+// stores are weakly ordered: the caller's parallel region must end with stream_fence() on each thread.
+inline void stream_copy(const float* src, float* dst, int64_t n) {
+#if defined(__AVX512F__)
+  if (reinterpret_cast<uintptr_t>(dst) % 64 == 0) {
+    int64_t i = 0;
+    for (; i + 16 <= n; i += 16) _mm512_stream_ps(dst + i, _mm512_loadu_ps(src + i));
+    for (; i < n; ++i) dst[i] = src[i];
+    return;
+  }
+#endif
+  std::memcpy(dst, src, size_t(n) * sizeof(float));
+}
+inline void stream_copy(const double* src, double* dst, int64_t n) {
+  std::memcpy(dst, src, size_t(n) * sizeof(double));
+}
+inline void stream_fence() {
+#if defined(__AVX512F__)
+  _mm_sfence();
+#endif
+}
+
 // y[i] = gelu(x[i]) for i < n; y may be x.
 inline void gelu(const double* x, double* y, int64_t n) {
   for (int64_t i = 0; i < n; ++i) y[i] = gelu(x[i]);

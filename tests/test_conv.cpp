@@ -299,8 +299,9 @@ TEST(GroupNormGelu, Gradients) {
 }
 
 TEST(GroupNormGelu, MatchesUnfusedAtAdapterShape) {
-  // The fused op against group_norm followed by gelu, float32, the adapter's first stage at N = 3.
-  const int64_t N = 3, C = 64, G = 8;
+  // The fused op against group_norm followed by gelu, float32, the adapter's first stage at N = 64: large
+  // enough (16 MiB) for the streaming stores of both ops' outputs and of the fused input gradient.
+  const int64_t N = 64, C = 64, G = 8;
   auto run = [&](bool fused, std::vector<std::vector<double>>& out) {
     Tensor x = randf({N, C, 32, 32}, 130, 2.0), w = randf({C}, 131), b = randf({C}, 132);
     x.set_requires_grad(true), w.set_requires_grad(true), b.set_requires_grad(true);
@@ -394,6 +395,31 @@ TEST(Conv2d, NonContiguousInputMatchesContiguousCopy) {
   // A non-contiguous weight too.
   Tensor wt = randf({8, 5, 1, 1}, 405).transpose(0, 1);
   same(conv2d(xc, wt, Tensor()), conv2d(xc, wt.contiguous(), Tensor()));
+}
+
+TEST(Conv2d, LargeDepthwiseMatchesPerSample) {
+  // At 16 MiB and more the depthwise output and input gradient are written with streaming stores; each
+  // plane must still equal the small (cached) computation of its own sample.
+  const int64_t N = 64, C = 64;
+  for (int stride : {1, 2}) {
+    Tensor x = randf({N, C, 32, 32}, 500 + stride), w = randf({C, 1, 3, 3}, 510 + stride);
+    Tensor b = randf({C}, 520 + stride);
+    x.set_requires_grad(true);
+    Tensor y = conv2d(x, w, b, stride, 1, C);
+    Tensor gy = randf(y.shape(), 530 + stride);
+    y.backward(gy);
+    const std::vector<double> yv = vec(y), dxv = vec(x.grad());
+    const int64_t ys = yv.size() / N, xs = dxv.size() / N;
+    for (int64_t n : {int64_t(0), N / 2, N - 1}) {
+      Tensor xn = x.detach().narrow(0, n, 1).contiguous();
+      xn.set_requires_grad(true);
+      Tensor yn = conv2d(xn, w, b, stride, 1, C);
+      yn.backward(gy.narrow(0, n, 1).contiguous());
+      EXPECT_EQ(vec(yn), std::vector<double>(yv.begin() + n * ys, yv.begin() + (n + 1) * ys)) << stride;
+      EXPECT_EQ(vec(xn.grad()), std::vector<double>(dxv.begin() + n * xs, dxv.begin() + (n + 1) * xs))
+          << stride;
+    }
+  }
 }
 
 TEST(Conv2d, ResultsDoNotDependOnThreadCount) {

@@ -14,6 +14,7 @@
 #include "core/autograd.h"
 #include "core/gemm.h"
 #include "core/parallel.h"
+#include "core/simd_math.h"
 
 namespace wm {
 
@@ -303,9 +304,10 @@ void dw_pack_gy(const T* gy, T* gq, const DwGeom& p) {
   }
 }
 
-// xq, k (3,3), bias -> y plane (Ho,Wo), computed flat into tmp (Ho·Q) and then copied out row by row.
+// xq, k (3,3), bias -> y plane (Ho,Wo), computed flat into tmp (Ho·Q) and then copied out row by row
+// (streamed past the caches when `stream`).
 template <int S, class T>
-void dw_forward_plane(const T* xq, const T* k, T bias, T* tmp, T* y, const DwGeom& p) {
+void dw_forward_plane(const T* xq, const T* k, T bias, T* tmp, T* y, bool stream, const DwGeom& p) {
   const T k0 = k[0], k1 = k[1], k2 = k[2], k3 = k[3], k4 = k[4], k5 = k[5], k6 = k[6], k7 = k[7], k8 = k[8];
   const T *x0 = xq + p.tap(0), *x1 = xq + p.tap(1), *x2 = xq + p.tap(2), *x3 = xq + p.tap(3);
   const T *x4 = xq + p.tap(4), *x5 = xq + p.tap(5), *x6 = xq + p.tap(6), *x7 = xq + p.tap(7);
@@ -318,6 +320,10 @@ void dw_forward_plane(const T* xq, const T* k, T bias, T* tmp, T* y, const DwGeo
   for (int64_t oh = 0; oh < p.Ho; ++oh) {
     const T* src = tmp + oh * p.Q;
     T* out = y + oh * p.Wo;
+    if (stream) {
+      simd::stream_copy(src, out, p.Wo);
+      continue;
+    }
     WM_SIMD
     for (int64_t ow = 0; ow < p.Wo; ++ow) out[ow] = src[ow];
   }
@@ -351,9 +357,10 @@ void dw_param_grad_plane(const T* xq, const T* gq, T* part, const DwGeom& p) {
   part[5] += a5, part[6] += a6, part[7] += a7, part[8] += a8, part[9] += a9;
 }
 
-// gq, k (3,3) -> dx plane (H,W) += (= when `fresh`). tmp: scratch of 2·plane elements (stride 2 only).
+// gq, k (3,3) -> dx plane (H,W) += (= when `fresh`, streamed past the caches when also `stream`, stride 2
+// only). tmp: scratch of 2·plane elements (stride 2 only).
 template <int S, class T>
-void dw_input_grad_plane(const T* gq, const T* k, T* tmp, T* dx, bool fresh, const DwGeom& p) {
+void dw_input_grad_plane(const T* gq, const T* k, T* tmp, T* dx, bool fresh, bool stream, const DwGeom& p) {
   const int64_t W = p.W, Q = p.Q;
   const T k0 = k[0], k1 = k[1], k2 = k[2], k3 = k[3], k4 = k[4], k5 = k[5], k6 = k[6], k7 = k[7], k8 = k[8];
   if constexpr (S == 1) {
@@ -392,7 +399,9 @@ void dw_input_grad_plane(const T* gq, const T* k, T* tmp, T* dx, bool fresh, con
       const int64_t r = ih + 1;
       const T* src = (r % 2 ? d1 : d0) + (r / 2) * 2 * Q + 1;
       T* out = dx + ih * W;
-      if (fresh) {
+      if (fresh && stream) {
+        simd::stream_copy(src, out, W);
+      } else if (fresh) {
         WM_SIMD
         for (int64_t iw = 0; iw < W; ++iw) out[iw] = src[iw];
       } else {
@@ -409,6 +418,7 @@ void dw_forward(const T* x, const T* w, const T* b, T* y, const ConvGeom& g) {
   const DwGeom p = dw_geom(g);
   const int64_t planes = g.N * g.C_in, slot = p.xq_elems() + p.Ho * p.Q;
   const int workers = worker_count(planes, 18 * planes * g.HWo());
+  const bool stream = planes * g.HWo() * int64_t(sizeof(T)) >= simd::kStreamBytes;
   Tensor scratch = Tensor::empty({workers * slot}, dtype_of<T>());
   T* sp = scratch.data<T>();
   run_workers(workers, planes, [&](int wk, int64_t t0, int64_t t1) {
@@ -418,8 +428,9 @@ void dw_forward(const T* x, const T* w, const T* b, T* y, const ConvGeom& g) {
     for (int64_t t = t0; t < t1; ++t) {
       const int64_t c = t % g.C_in;
       dw_pack_x(x + t * g.HW(), xq, p);
-      dw_forward_plane<S>(xq, w + c * 9, b ? b[c] : T(0), tmp, y + t * g.HWo(), p);
+      dw_forward_plane<S>(xq, w + c * 9, b ? b[c] : T(0), tmp, y + t * g.HWo(), stream, p);
     }
+    if (stream) simd::stream_fence();
   });
 }
 
@@ -441,6 +452,7 @@ void dw_backward(const T* x, const T* w, const T* gy, T* dx, bool fresh, T* dw, 
   const int64_t xq_elems = dw ? p.xq_elems() : 0, tmp_elems = dx && S == 2 ? 2 * p.plane : 0;
   const int64_t slot = xq_elems + p.gplane + tmp_elems;
   const int workers = worker_count(tasks, 18 * g.N * C * g.HWo() * ((dx ? 1 : 0) + (dw ? 1 : 0)));
+  const bool stream = g.N * C * g.HW() * int64_t(sizeof(T)) >= simd::kStreamBytes;
   Tensor scratch = Tensor::empty({workers * slot}, dtype_of<T>());
   T* sp = scratch.data<T>();
   run_workers(workers, tasks, [&](int wk, int64_t t0, int64_t t1) {
@@ -456,10 +468,11 @@ void dw_backward(const T* x, const T* w, const T* gy, T* dx, bool fresh, T* dw, 
           dw_pack_gy(gy + plane * g.HWo(), gq, p);
           if (dw) dw_pack_x(x + plane * g.HW(), xq, p);
           if (params) dw_param_grad_plane<S>(dw ? xq : nullptr, gq, pp + (ch * C + c) * kPitch, p);
-          if (dx) dw_input_grad_plane<S>(gq, w + c * 9, tmp, dx + plane * g.HW(), fresh, p);
+          if (dx) dw_input_grad_plane<S>(gq, w + c * 9, tmp, dx + plane * g.HW(), fresh, stream, p);
         }
       }
     }
+    if (stream) simd::stream_fence();
   });
   if (!params) return;
   // Partial (chunk, c, i) -> dw[c·9 + i] (i < 9) or db[c] (i = 9), summed over chunks in order.

@@ -29,7 +29,11 @@ struct GnGeom {
 template <bool Gelu, class T>
 void gn_forward(const T* x, const T* w, const T* b, T* y, T* mean, T* rstd, const GnGeom& g, T eps) {
   const int64_t Cg = g.Cg(), S = g.S, M = g.M();
+  // Large outputs go through a per-thread row in L1 and are streamed out (simd::kStreamBytes).
+  const bool stream = g.N * g.C * S * int64_t(sizeof(T)) >= simd::kStreamBytes;
+  Tensor rows_t = Tensor::empty({stream ? max_threads() * S : 1}, dtype_of<T>());
   parallel_for(g.N * g.G, 6 * g.N * g.C * S, [&](int64_t t0, int64_t t1) {
+    T* row = stream ? rows_t.template data<T>() + omp_get_thread_num() * S : nullptr;
     for (int64_t t = t0; t < t1; ++t) {
       const T* xg = x + t * M;  // (n·C + grp·Cg)·S with t = n·G + grp
       // Statistics accumulate in double: a float sum of thousands of same-sign values drifts by many
@@ -53,12 +57,15 @@ void gn_forward(const T* x, const T* w, const T* b, T* y, T* mean, T* rstd, cons
         const T shift = (b ? b[c0 + cc] : T(0)) - mu * a;
         const T* xr = xg + cc * S;
         T* yr = y + t * M + cc * S;
+        T* out = stream ? row : yr;
         WM_SIMD
-        for (int64_t i = 0; i < S; ++i) yr[i] = xr[i] * a + shift;
+        for (int64_t i = 0; i < S; ++i) out[i] = xr[i] * a + shift;
         // In place while the row is in L1; the same two steps as group_norm followed by gelu.
-        if constexpr (Gelu) simd::gelu(yr, yr, S);
+        if constexpr (Gelu) simd::gelu(out, out, S);
+        if (stream) simd::stream_copy(row, yr, S);
       }
     }
+    if (stream) simd::stream_fence();
   });
 }
 
@@ -76,6 +83,8 @@ void gn_backward(const T* x, const T* w, const T* b, const T* mean, const T* rst
   T* sums = sums_t.data<T>();
   Tensor pre_t;  // (threads, M): the fused op's gy·gelu'
   if constexpr (Gelu) pre_t = Tensor::empty({max_threads(), M}, dtype_of<T>());
+  // A fresh fused dx is staged in `pre` and streamed out (simd::kStreamBytes).
+  const bool stream = Gelu && g.N * g.C * S * int64_t(sizeof(T)) >= simd::kStreamBytes;
   parallel_for(g.N * g.G, (Gelu ? 40 : 8) * g.N * g.C * S, [&](int64_t t0, int64_t t1) {
     T* pre = Gelu ? pre_t.template data<T>() + omp_get_thread_num() * M : nullptr;
     for (int64_t t = t0; t < t1; ++t) {
@@ -118,7 +127,13 @@ void gn_backward(const T* x, const T* w, const T* b, const T* mean, const T* rst
         const T alpha = r * (w ? w[c0 + cc] : T(1));
         const T *gr = gt + cc * S, *xr = x + t * M + cc * S;
         T* dr = dx + t * M + cc * S;
-        if (fresh) {
+        if (fresh && stream) {
+          // The row of `pre` has been read for the last time: overwrite it, then stream it out.
+          T* pr = pre + cc * S;
+          WM_SIMD
+          for (int64_t i = 0; i < S; ++i) pr[i] = alpha * pr[i] - beta * xr[i] + delta;
+          simd::stream_copy(pr, dr, S);
+        } else if (fresh) {
           WM_SIMD
           for (int64_t i = 0; i < S; ++i) dr[i] = alpha * gr[i] - beta * xr[i] + delta;
         } else {
@@ -127,6 +142,7 @@ void gn_backward(const T* x, const T* w, const T* b, const T* mean, const T* rst
         }
       }
     }
+    if (stream) simd::stream_fence();
   });
   if (!dw && !db) return;
   parallel_for(g.C, 2 * g.N * g.C, [&](int64_t c0, int64_t c1) {
