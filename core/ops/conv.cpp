@@ -7,6 +7,7 @@
 #include "core/ops/conv.h"
 
 #include <algorithm>
+#include <atomic>
 #include <cassert>
 #include <cstdint>
 #include <string>
@@ -46,7 +47,8 @@ int worker_count(int64_t tasks, int64_t work) {
   return int(std::clamp<int64_t>(tasks, 1, max_threads()));
 }
 
-// Calls f(worker, t0, t1) once per worker with a contiguous share [t0, t1) of the tasks. `worker` indexes
+// Calls f(worker, t0, t1) on contiguous blocks [t0, t1) of the tasks, handed out dynamically (see
+// parallel_for_dynamic): a task's result never depends on the worker that runs it, `worker` only indexes
 // per-worker scratch. With one worker the call stays outside any parallel region, so the GEMMs inside
 // may thread themselves (one big sample).
 template <class F>
@@ -56,9 +58,14 @@ void run_workers(int workers, int64_t tasks, F&& f) {
     f(0, int64_t(0), tasks);
     return;
   }
-  parallel_for(workers, INT64_MAX, [&](int64_t w0, int64_t w1) {
-    for (int64_t wk = w0; wk < w1; ++wk) f(int(wk), tasks * wk / workers, tasks * (wk + 1) / workers);
-  });
+  const int64_t block = std::max<int64_t>(1, tasks / (8 * int64_t(workers)));
+  std::atomic<int64_t> next{0};
+#pragma omp parallel num_threads(workers)
+  {
+    const int wk = omp_get_thread_num();
+    for (int64_t t0 = next.fetch_add(block); t0 < tasks; t0 = next.fetch_add(block))
+      f(wk, t0, std::min(tasks, t0 + block));
+  }
 }
 
 // Weight and bias gradients are summed per chunk of samples, then over chunks in order. The chunking

@@ -32,7 +32,7 @@ void gn_forward(const T* x, const T* w, const T* b, T* y, T* mean, T* rstd, cons
   // Large outputs go through a per-thread row in L1 and are streamed out (simd::kStreamBytes).
   const bool stream = g.N * g.C * S * int64_t(sizeof(T)) >= simd::kStreamBytes;
   Tensor rows_t = Tensor::empty({stream ? max_threads() * S : 1}, dtype_of<T>());
-  parallel_for(g.N * g.G, 6 * g.N * g.C * S, [&](int64_t t0, int64_t t1) {
+  parallel_for_dynamic(g.N * g.G, 6 * g.N * g.C * S, [&](int64_t t0, int64_t t1) {
     T* row = stream ? rows_t.template data<T>() + omp_get_thread_num() * S : nullptr;
     for (int64_t t = t0; t < t1; ++t) {
       const T* xg = x + t * M;  // (n·C + grp·Cg)·S with t = n·G + grp
@@ -85,7 +85,7 @@ void gn_backward(const T* x, const T* w, const T* b, const T* mean, const T* rst
   if constexpr (Gelu) pre_t = Tensor::empty({max_threads(), M}, dtype_of<T>());
   // A fresh fused dx is staged in `pre` and streamed out (simd::kStreamBytes).
   const bool stream = Gelu && g.N * g.C * S * int64_t(sizeof(T)) >= simd::kStreamBytes;
-  parallel_for(g.N * g.G, (Gelu ? 40 : 8) * g.N * g.C * S, [&](int64_t t0, int64_t t1) {
+  parallel_for_dynamic(g.N * g.G, (Gelu ? 40 : 8) * g.N * g.C * S, [&](int64_t t0, int64_t t1) {
     T* pre = Gelu ? pre_t.template data<T>() + omp_get_thread_num() * M : nullptr;
     for (int64_t t = t0; t < t1; ++t) {
       const T mu = mean[t], r = rstd[t];
