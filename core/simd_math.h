@@ -215,6 +215,13 @@ inline __m512 gelu_side(__m512 x, __m512 v) {
 }  // namespace detail
 #endif
 
+// Asks for the cache lines of n elements at p (software prefetch).
+template <class T>
+inline void prefetch(const T* p, int64_t n) {
+  const char* c = reinterpret_cast<const char*>(p);
+  for (int64_t off = 0; off < n * int64_t(sizeof(T)); off += 64) __builtin_prefetch(c + off, 0, 3);
+}
+
 // Tensors far larger than the caches (the adapter's 32x32 activations are 0.2 GB) are written with
 // non-temporal stores: a normal store first reads the line it overwrites, a third of the traffic of an
 // elementwise pass. Below this many bytes the output is better left in cache for its consumer.

@@ -434,6 +434,7 @@ void dw_forward(const T* x, const T* w, const T* b, T* y, const ConvGeom& g) {
     std::fill(xq, xq + slot, T(0));
     for (int64_t t = t0; t < t1; ++t) {
       const int64_t c = t % g.C_in;
+      if (t + 1 < t1) simd::prefetch(x + (t + 1) * g.HW(), g.HW());  // as in dw_backward
       dw_pack_x(x + t * g.HW(), xq, p);
       dw_forward_plane<S>(xq, w + c * 9, b ? b[c] : T(0), tmp, y + t * g.HWo(), stream, p);
     }
@@ -472,6 +473,12 @@ void dw_backward(const T* x, const T* w, const T* gy, T* dx, bool fresh, T* dw, 
       for (int64_t n = g.N * ch / chunks; n < g.N * (ch + 1) / chunks; ++n) {
         for (int64_t c = c0; c < c1; ++c) {
           const int64_t plane = n * C + c;
+          // The next plane's x is a new 4 KiB page (32x32): fetch it while this one computes.
+          if (dw && (c + 1 < c1 || n + 1 < g.N * (ch + 1) / chunks)) {
+            const int64_t next = c + 1 < c1 ? plane + 1 : (n + 1) * C + c0;
+            simd::prefetch(x + next * g.HW(), g.HW());
+            simd::prefetch(gy + next * g.HWo(), g.HWo());
+          }
           dw_pack_gy(gy + plane * g.HWo(), gq, p);
           if (dw) dw_pack_x(x + plane * g.HW(), xq, p);
           if (params) dw_param_grad_plane<S>(dw ? xq : nullptr, gq, pp + (ch * C + c) * kPitch, p);

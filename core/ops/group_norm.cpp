@@ -94,6 +94,13 @@ void gn_backward(const T* x, const T* w, const T* b, const T* mean, const T* rst
       if constexpr (Gelu) {
         // The same pre-activation as the forward computed, so gelu' is taken where gelu was.
         for (int64_t cc = 0; cc < Cg; ++cc) {
+          // Each row is a new 4 KiB page (at the adapter's 32x32) of two interleaved streams, on which
+          // the hardware prefetcher has to retrain: fetch the next rows (the next task's first ones after
+          // the last channel) while this one computes.
+          if (t + 1 < t1 || cc + 1 < Cg) {
+            simd::prefetch(x + t * M + (cc + 1) * S, S);
+            simd::prefetch(gy + t * M + (cc + 1) * S, S);
+          }
           const T a = w ? r * w[c0 + cc] : r;
           const T shift = (b ? b[c0 + cc] : T(0)) - mu * a;
           const T *gr = gy + t * M + cc * S, *xr = x + t * M + cc * S;
