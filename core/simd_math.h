@@ -2,6 +2,8 @@
 // Branch-free elementary functions that GCC vectorizes inside `#pragma omp simd` loops. glibc's expf and
 // erff are scalar calls, and GELU/softmax over transformer activations would spend most of their time
 // there. float versions are accurate to a few ulp; double versions defer to libm (gradient checks).
+// Also: GELU and its derivative over whole rows (AVX-512 table kernels), and the streaming-store and
+// prefetch helpers of the memory-bound adapter kernels.
 #include <cmath>
 #include <cstdint>
 #include <cstring>
