@@ -7,6 +7,7 @@
 #include "core/ops/conv.h"
 
 #include <algorithm>
+#include <atomic>
 #include <cassert>
 #include <cstdint>
 #include <string>
@@ -14,6 +15,7 @@
 #include "core/autograd.h"
 #include "core/gemm.h"
 #include "core/parallel.h"
+#include "core/simd_math.h"
 
 namespace wm {
 
@@ -45,7 +47,8 @@ int worker_count(int64_t tasks, int64_t work) {
   return int(std::clamp<int64_t>(tasks, 1, max_threads()));
 }
 
-// Calls f(worker, t0, t1) once per worker with a contiguous share [t0, t1) of the tasks. `worker` indexes
+// Calls f(worker, t0, t1) on contiguous blocks [t0, t1) of the tasks, handed out dynamically (see
+// parallel_for_dynamic): a task's result never depends on the worker that runs it, `worker` only indexes
 // per-worker scratch. With one worker the call stays outside any parallel region, so the GEMMs inside
 // may thread themselves (one big sample).
 template <class F>
@@ -55,9 +58,14 @@ void run_workers(int workers, int64_t tasks, F&& f) {
     f(0, int64_t(0), tasks);
     return;
   }
-  parallel_for(workers, INT64_MAX, [&](int64_t w0, int64_t w1) {
-    for (int64_t wk = w0; wk < w1; ++wk) f(int(wk), tasks * wk / workers, tasks * (wk + 1) / workers);
-  });
+  const int64_t block = std::max<int64_t>(1, tasks / (8 * int64_t(workers)));
+  std::atomic<int64_t> next{0};
+#pragma omp parallel num_threads(workers)
+  {
+    const int wk = omp_get_thread_num();
+    for (int64_t t0 = next.fetch_add(block); t0 < tasks; t0 = next.fetch_add(block))
+      f(wk, t0, std::min(tasks, t0 + block));
+  }
 }
 
 // Weight and bias gradients are summed per chunk of samples, then over chunks in order. The chunking
@@ -170,14 +178,15 @@ void conv_forward(const T* x, const T* w, const T* b, T* y, const ConvGeom& g) {
   });
 }
 
-// gy (N,C_out,Ho,Wo) -> dx (N,C_in,H,W) +=, dw (C_out,K) +=, db (C_out) +=; each output may be null
-// (not needed), and x / w may be null when dw / dx is not needed.
+// gy (N,C_out,Ho,Wo) -> dx (N,C_in,H,W) += (= when `fresh`: dx holds no gradient yet, and skipping its
+// zero fill saves a pass over an activation-sized buffer), dw (C_out,K) +=, db (C_out) +=; each output
+// may be null (not needed), and x / w may be null when dw / dx is not needed.
 //   dw_gᵀ += col_g (K, Ho·Wo) · gy_gᵀ,   dcol_g = w_gᵀ · gy_g,   dx += col2im(dcol)
 // The weight gradient is accumulated transposed, (K, C_out/groups) per group: the GEMM's register tile
 // is 14 rows by 32 columns, and for the adapter's pw 33->64 layer (K = 33) the untransposed product
 // would have 33 columns, i.e. a second, almost empty column panel (measured 1.35x slower).
 template <class T>
-void conv_backward(const T* x, const T* w, const T* gy, T* dx, T* dw, T* db, const ConvGeom& g) {
+void conv_backward(const T* x, const T* w, const T* gy, T* dx, bool fresh, T* dw, T* db, const ConvGeom& g) {
   const int64_t K = g.K(), HWo = g.HWo(), cog = g.cout_g(), CK = g.groups * K;
   const bool direct = g.pointwise();
   const int64_t chunks = chunk_count(g.N);
@@ -222,8 +231,11 @@ void conv_backward(const T* x, const T* w, const T* gy, T* dx, T* dw, T* db, con
           T* dst = direct ? dxn : dcol;
           for (int64_t gr = 0; gr < g.groups; ++gr)
             gemm::gemm<T>(K, HWo, cog, 1, w + gr * cog * K, 1, K, gyn + gr * cog * HWo, HWo, 1,
-                          direct ? 1 : 0, dst + gr * K * HWo, HWo, 1);
-          if (!direct) col2im_add(dcol, dxn, g);
+                          direct && !fresh ? 1 : 0, dst + gr * K * HWo, HWo, 1);
+          if (!direct) {
+            if (fresh) std::fill(dxn, dxn + g.C_in * g.HW(), T(0));  // the sample's share, still in cache
+            col2im_add(dcol, dxn, g);
+          }
         }
       }
     }
@@ -299,9 +311,10 @@ void dw_pack_gy(const T* gy, T* gq, const DwGeom& p) {
   }
 }
 
-// xq, k (3,3), bias -> y plane (Ho,Wo), computed flat into tmp (Ho·Q) and then copied out row by row.
+// xq, k (3,3), bias -> y plane (Ho,Wo), computed flat into tmp (Ho·Q) and then copied out row by row
+// (streamed past the caches when `stream`).
 template <int S, class T>
-void dw_forward_plane(const T* xq, const T* k, T bias, T* tmp, T* y, const DwGeom& p) {
+void dw_forward_plane(const T* xq, const T* k, T bias, T* tmp, T* y, bool stream, const DwGeom& p) {
   const T k0 = k[0], k1 = k[1], k2 = k[2], k3 = k[3], k4 = k[4], k5 = k[5], k6 = k[6], k7 = k[7], k8 = k[8];
   const T *x0 = xq + p.tap(0), *x1 = xq + p.tap(1), *x2 = xq + p.tap(2), *x3 = xq + p.tap(3);
   const T *x4 = xq + p.tap(4), *x5 = xq + p.tap(5), *x6 = xq + p.tap(6), *x7 = xq + p.tap(7);
@@ -314,6 +327,10 @@ void dw_forward_plane(const T* xq, const T* k, T bias, T* tmp, T* y, const DwGeo
   for (int64_t oh = 0; oh < p.Ho; ++oh) {
     const T* src = tmp + oh * p.Q;
     T* out = y + oh * p.Wo;
+    if (stream) {
+      simd::stream_copy(src, out, p.Wo);
+      continue;
+    }
     WM_SIMD
     for (int64_t ow = 0; ow < p.Wo; ++ow) out[ow] = src[ow];
   }
@@ -347,9 +364,10 @@ void dw_param_grad_plane(const T* xq, const T* gq, T* part, const DwGeom& p) {
   part[5] += a5, part[6] += a6, part[7] += a7, part[8] += a8, part[9] += a9;
 }
 
-// gq, k (3,3) -> dx plane (H,W) +=. tmp: scratch of 2·plane elements (stride 2 only).
+// gq, k (3,3) -> dx plane (H,W) += (= when `fresh`, streamed past the caches when also `stream`, stride 2
+// only). tmp: scratch of 2·plane elements (stride 2 only).
 template <int S, class T>
-void dw_input_grad_plane(const T* gq, const T* k, T* tmp, T* dx, const DwGeom& p) {
+void dw_input_grad_plane(const T* gq, const T* k, T* tmp, T* dx, bool fresh, bool stream, const DwGeom& p) {
   const int64_t W = p.W, Q = p.Q;
   const T k0 = k[0], k1 = k[1], k2 = k[2], k3 = k[3], k4 = k[4], k5 = k[5], k6 = k[6], k7 = k[7], k8 = k[8];
   if constexpr (S == 1) {
@@ -357,10 +375,17 @@ void dw_input_grad_plane(const T* gq, const T* k, T* tmp, T* dx, const DwGeom& p
     for (int64_t ih = 0; ih < p.H; ++ih) {
       const T *q0 = gq + (ih + 2) * Q, *q1 = q0 - Q, *q2 = q1 - Q;  // kh = 0, 1, 2
       T* out = dx + ih * W;
-      WM_SIMD
-      for (int64_t iw = 0; iw < W; ++iw)
-        out[iw] += k0 * q0[iw + 2] + k1 * q0[iw + 1] + k2 * q0[iw] + k3 * q1[iw + 2] + k4 * q1[iw + 1] +
-                   k5 * q1[iw] + k6 * q2[iw + 2] + k7 * q2[iw + 1] + k8 * q2[iw];
+      auto v = [&](int64_t iw) {
+        return k0 * q0[iw + 2] + k1 * q0[iw + 1] + k2 * q0[iw] + k3 * q1[iw + 2] + k4 * q1[iw + 1] +
+               k5 * q1[iw] + k6 * q2[iw + 2] + k7 * q2[iw + 1] + k8 * q2[iw];
+      };
+      if (fresh) {
+        WM_SIMD
+        for (int64_t iw = 0; iw < W; ++iw) out[iw] = v(iw);
+      } else {
+        WM_SIMD
+        for (int64_t iw = 0; iw < W; ++iw) out[iw] += v(iw);
+      }
     }
   } else {
     // By phase: padded input row r = ih + 1 = 2a + pr and column j = iw + 1 = 2b + pc get taps with
@@ -381,8 +406,15 @@ void dw_input_grad_plane(const T* gq, const T* k, T* tmp, T* dx, const DwGeom& p
       const int64_t r = ih + 1;
       const T* src = (r % 2 ? d1 : d0) + (r / 2) * 2 * Q + 1;
       T* out = dx + ih * W;
-      WM_SIMD
-      for (int64_t iw = 0; iw < W; ++iw) out[iw] += src[iw];
+      if (fresh && stream) {
+        simd::stream_copy(src, out, W);
+      } else if (fresh) {
+        WM_SIMD
+        for (int64_t iw = 0; iw < W; ++iw) out[iw] = src[iw];
+      } else {
+        WM_SIMD
+        for (int64_t iw = 0; iw < W; ++iw) out[iw] += src[iw];
+      }
     }
   }
 }
@@ -393,6 +425,7 @@ void dw_forward(const T* x, const T* w, const T* b, T* y, const ConvGeom& g) {
   const DwGeom p = dw_geom(g);
   const int64_t planes = g.N * g.C_in, slot = p.xq_elems() + p.Ho * p.Q;
   const int workers = worker_count(planes, 18 * planes * g.HWo());
+  const bool stream = planes * g.HWo() * int64_t(sizeof(T)) >= simd::kStreamBytes;
   Tensor scratch = Tensor::empty({workers * slot}, dtype_of<T>());
   T* sp = scratch.data<T>();
   run_workers(workers, planes, [&](int wk, int64_t t0, int64_t t1) {
@@ -401,19 +434,21 @@ void dw_forward(const T* x, const T* w, const T* b, T* y, const ConvGeom& g) {
     std::fill(xq, xq + slot, T(0));
     for (int64_t t = t0; t < t1; ++t) {
       const int64_t c = t % g.C_in;
+      if (t + 1 < t1) simd::prefetch(x + (t + 1) * g.HW(), g.HW());  // as in dw_backward
       dw_pack_x(x + t * g.HW(), xq, p);
-      dw_forward_plane<S>(xq, w + c * 9, b ? b[c] : T(0), tmp, y + t * g.HWo(), p);
+      dw_forward_plane<S>(xq, w + c * 9, b ? b[c] : T(0), tmp, y + t * g.HWo(), stream, p);
     }
+    if (stream) simd::stream_fence();
   });
 }
 
-// gy (N,C,Ho,Wo) -> dx (N,C,H,W) +=, dw (C,1,3,3) +=, db (C) +=, each optional. A task is a chunk of
-// samples (times a block of channels when there are fewer chunks than threads) and walks its planes in
-// memory order: sample-major, so that consecutive planes are adjacent and the hardware prefetcher keeps
+// gy (N,C,Ho,Wo) -> dx (N,C,H,W) += (= when `fresh`), dw (C,1,3,3) +=, db (C) +=, each optional. A task is a
+// chunk of samples (times a block of channels when there are fewer chunks than threads) and walks its planes
+// in memory order: sample-major, so that consecutive planes are adjacent and the hardware prefetcher keeps
 // streaming (a channel-major walk jumps C·H·W elements, a new page, every plane). The dw/db partial of
 // each (chunk, channel) sums its planes in sample order whatever the channel blocking.
 template <int S, class T>
-void dw_backward(const T* x, const T* w, const T* gy, T* dx, T* dw, T* db, const ConvGeom& g) {
+void dw_backward(const T* x, const T* w, const T* gy, T* dx, bool fresh, T* dw, T* db, const ConvGeom& g) {
   const DwGeom p = dw_geom(g);
   const int64_t C = g.C_in, chunks = chunk_count(g.N);
   const int64_t cblocks = std::clamp<int64_t>((2 * max_threads() + chunks - 1) / chunks, 1, C);
@@ -425,6 +460,7 @@ void dw_backward(const T* x, const T* w, const T* gy, T* dx, T* dw, T* db, const
   const int64_t xq_elems = dw ? p.xq_elems() : 0, tmp_elems = dx && S == 2 ? 2 * p.plane : 0;
   const int64_t slot = xq_elems + p.gplane + tmp_elems;
   const int workers = worker_count(tasks, 18 * g.N * C * g.HWo() * ((dx ? 1 : 0) + (dw ? 1 : 0)));
+  const bool stream = g.N * C * g.HW() * int64_t(sizeof(T)) >= simd::kStreamBytes;
   Tensor scratch = Tensor::empty({workers * slot}, dtype_of<T>());
   T* sp = scratch.data<T>();
   run_workers(workers, tasks, [&](int wk, int64_t t0, int64_t t1) {
@@ -437,13 +473,20 @@ void dw_backward(const T* x, const T* w, const T* gy, T* dx, T* dw, T* db, const
       for (int64_t n = g.N * ch / chunks; n < g.N * (ch + 1) / chunks; ++n) {
         for (int64_t c = c0; c < c1; ++c) {
           const int64_t plane = n * C + c;
+          // The next plane's x is a new 4 KiB page (32x32): fetch it while this one computes.
+          if (dw && (c + 1 < c1 || n + 1 < g.N * (ch + 1) / chunks)) {
+            const int64_t next = c + 1 < c1 ? plane + 1 : (n + 1) * C + c0;
+            simd::prefetch(x + next * g.HW(), g.HW());
+            simd::prefetch(gy + next * g.HWo(), g.HWo());
+          }
           dw_pack_gy(gy + plane * g.HWo(), gq, p);
           if (dw) dw_pack_x(x + plane * g.HW(), xq, p);
           if (params) dw_param_grad_plane<S>(dw ? xq : nullptr, gq, pp + (ch * C + c) * kPitch, p);
-          if (dx) dw_input_grad_plane<S>(gq, w + c * 9, tmp, dx + plane * g.HW(), p);
+          if (dx) dw_input_grad_plane<S>(gq, w + c * 9, tmp, dx + plane * g.HW(), fresh, stream, p);
         }
       }
     }
+    if (stream) simd::stream_fence();
   });
   if (!params) return;
   // Partial (chunk, c, i) -> dw[c·9 + i] (i < 9) or db[c] (i = 9), summed over chunks in order.
@@ -467,7 +510,8 @@ struct Conv2dNode : Node {
   const char* name() const override { return "conv2d"; }
   void backward(const Tensor& gy) override {
     const Tensor &xin = inputs[0], &win = inputs[1], &bin = inputs[2];
-    Tensor dx = xin.requires_grad() ? grad_buffer(xin) : Tensor();
+    bool fresh = false;
+    Tensor dx = xin.requires_grad() ? grad_target(xin, fresh) : Tensor();
     Tensor dw = win.requires_grad() ? grad_buffer(win) : Tensor();
     Tensor db = bin.defined() && bin.requires_grad() ? grad_buffer(bin) : Tensor();
     if (!dx.defined() && !dw.defined() && !db.defined()) return;
@@ -479,11 +523,11 @@ struct Conv2dNode : Node {
       const T* wp = w.defined() ? w.data<T>() : nullptr;
       assert((!dxp || wp) && (!dwp || xp));
       if (g.depthwise3x3() && g.sh == 1)
-        dw_backward<1, T>(xp, wp, gy.data<T>(), dxp, dwp, dbp, g);
+        dw_backward<1, T>(xp, wp, gy.data<T>(), dxp, fresh, dwp, dbp, g);
       else if (g.depthwise3x3())
-        dw_backward<2, T>(xp, wp, gy.data<T>(), dxp, dwp, dbp, g);
+        dw_backward<2, T>(xp, wp, gy.data<T>(), dxp, fresh, dwp, dbp, g);
       else
-        conv_backward<T>(xp, wp, gy.data<T>(), dxp, dwp, dbp, g);
+        conv_backward<T>(xp, wp, gy.data<T>(), dxp, fresh, dwp, dbp, g);
     });
   }
 };
