@@ -157,6 +157,22 @@ TEST(OrientedGradients, OrientationPartTurnsWithTheImageAndKeepsTheHistogram) {
   // depending on the warp's convention; the magnitude is what matters.
   EXPECT_NEAR(std::abs(std::remainder(after - before, 2 * M_PI)), 35.0 * M_PI / 180, 6.0 * M_PI / 180);
   EXPECT_THROW(OrientedGradientBackbone(OrientedGradientOptions{10, 12, 16, 0.2, 1.0}), std::invalid_argument);
+
+  // Harmonics 1 and 4: 132-D, the 4th-harmonic pair turns by 4 × 35° (mod 360°).
+  o.orientation_harmonics = {1, 4};
+  OrientedGradientBackbone harmonic(o);
+  DescriptorGrid h0, h1;
+  describe_frame(harmonic, img, h0, scratch);
+  describe_frame(harmonic, warp(img, similarity_about(a.centre(cell), 35.0, 1.0, {0, 0})), h1, scratch);
+  ASSERT_EQ(h0.dim, 132);
+  const double k1 = std::atan2(h0.cell(cell)[129], h0.cell(cell)[128]);
+  EXPECT_NEAR(k1, before, 1e-5);
+  const double turn4 = std::remainder(std::atan2(h1.cell(cell)[131], h1.cell(cell)[130]) -
+                                          std::atan2(h0.cell(cell)[131], h0.cell(cell)[130]),
+                                      2 * M_PI);
+  EXPECT_NEAR(std::abs(std::remainder(turn4 - 4 * (after - before), 2 * M_PI)), 0.0, 1e-3);
+  o.orientation_harmonics = {};
+  EXPECT_THROW(OrientedGradientBackbone{o}, std::invalid_argument);
 }
 
 TEST(Matching, RecoversAKnownSimilarity) {

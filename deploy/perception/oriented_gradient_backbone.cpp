@@ -1,5 +1,7 @@
 #include "deploy/perception/oriented_gradient_backbone.h"
 
+#include <algorithm>
+
 #include <cmath>
 #include <sstream>
 #include <stdexcept>
@@ -67,17 +69,25 @@ void pool2(const cv::Mat& in, cv::Mat& out) {
 OrientedGradientBackbone::OrientedGradientBackbone(OrientedGradientOptions options) : opt_(options) {
   if (!(opt_.cell > 0) || !(opt_.orientation_sigma > 0) || opt_.orientation_channels < 8 ||
       opt_.orientation_channels > kMaxChannels || !(opt_.clip > 0 && opt_.clip <= 1) ||
-      !(opt_.orientation_weight >= 0 && opt_.orientation_weight < 1))
+      !(opt_.orientation_weight >= 0 && opt_.orientation_weight < 1) || opt_.orientation_harmonics.empty() ||
+      std::any_of(opt_.orientation_harmonics.begin(), opt_.orientation_harmonics.end(),
+                  [](int k) { return k < 1 || k > 8; }))
     throw std::invalid_argument(
         "oriented_gradients: cell and orientation_sigma must be > 0, "
-        "orientation_channels in [8, 32], clip in (0, 1], orientation_weight in [0, 1)");
+        "orientation_channels in [8, 32], clip in (0, 1], orientation_weight in [0, 1), orientation_harmonics from 1..8, not empty");
 }
 
 std::string OrientedGradientBackbone::identity() const {
   std::ostringstream s;
   s << "oriented_gradients_v1(cell=" << opt_.cell << ",orientation_sigma=" << opt_.orientation_sigma
     << ",channels=" << opt_.orientation_channels << ",clip=" << opt_.clip;
-  if (opt_.orientation_weight > 0) s << ",orientation_weight=" << opt_.orientation_weight;
+  if (opt_.orientation_weight > 0) {
+    s << ",orientation_weight=" << opt_.orientation_weight;
+    if (opt_.orientation_harmonics != std::vector<int>{1}) {
+      s << ",harmonics=";
+      for (size_t i = 0; i < opt_.orientation_harmonics.size(); ++i) s << (i ? "/" : "") << opt_.orientation_harmonics[i];
+    }
+  }
   s << ")";
   return s.str();
 }
@@ -188,9 +198,15 @@ void OrientedGradientBackbone::describe(const nn::RgbView& rgb, float* out) {
         for (int k = 0; k < H; ++k) d[k] = pass == 0 ? std::min(d[k] * inv, float(opt_.clip)) : d[k] * inv;
       }
       if (D > H) {
+        const size_t n = opt_.orientation_harmonics.size();
         const float w = float(opt_.orientation_weight), keep = float(std::sqrt(1.0 - double(w) * w));
+        const float wk = w / float(std::sqrt(double(n)));
         for (int k = 0; k < H; ++k) d[k] *= keep;
-        d[H] = w * c, d[H + 1] = w * s;
+        for (size_t h = 0; h < n; ++h) {
+          const int k = opt_.orientation_harmonics[h];
+          d[H + 2 * h] = k == 1 ? wk * c : wk * float(std::cos(k * phi));
+          d[H + 2 * h + 1] = k == 1 ? wk * s : wk * float(std::sin(k * phi));
+        }
       }
     }
   });

@@ -29,12 +29,18 @@ struct OrientedGradientOptions {
   // in-plane rotation, as it can with DINOv2's features, while matching changes little for small w
   // (cosine similarity moves by at most 2w² between opposite orientations).
   double orientation_weight = 0.0;
+  // Which harmonics k of φ the orientation part holds, as (cos kφ, sin kφ) pairs sharing the weight w.
+  // The first harmonic of a symmetric target's edges cancels when pooled over it (a rectangle's edge
+  // normals point four ways); its 4th harmonic adds up, and turns by 4θ when the target turns by θ.
+  std::vector<int> orientation_harmonics = {1};
 };
 
 class OrientedGradientBackbone final : public nn::Backbone {
  public:
   explicit OrientedGradientBackbone(OrientedGradientOptions options = {});
-  int dim() const override { return 4 * 4 * 8 + (opt_.orientation_weight > 0 ? 2 : 0); }
+  int dim() const override {
+    return 4 * 4 * 8 + (opt_.orientation_weight > 0 ? 2 * int(opt_.orientation_harmonics.size()) : 0);
+  }
   std::string identity() const override;
   void describe(const nn::RgbView& rgb, float* out) override;
   bool accepts_any_size() const override { return true; }

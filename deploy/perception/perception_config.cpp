@@ -1,5 +1,7 @@
 #include "deploy/perception/perception_config.h"
 
+#include <cmath>
+
 #include "deploy/perception/oriented_gradient_backbone.h"
 #include "nn/backbone/dinov2.h"
 
@@ -12,6 +14,14 @@ BackboneConfig parse_backbone_config(ConfigReader& r) {
     c.cell = r.number_in("cell", 2.0, 64.0, c.cell);
     c.orientation_sigma = r.number_in("orientation_sigma", 1.0, 128.0, c.orientation_sigma);
     c.orientation_weight = r.number_in("orientation_weight", 0.0, 0.9, c.orientation_weight);
+    if (r.has("orientation_harmonics")) {
+      c.orientation_harmonics.clear();
+      for (double k : r.numbers("orientation_harmonics")) {
+        if (k < 1 || k > 8 || k != std::floor(k)) r.fail("orientation_harmonics", "harmonics are integers in 1..8");
+        c.orientation_harmonics.push_back(int(k));
+      }
+      if (c.orientation_harmonics.empty()) r.fail("orientation_harmonics", "needs at least one harmonic");
+    }
   } else {
     c.weights = r.string("weights");
     c.interpolation = r.choice("interpolation", {"original", "huggingface"}, c.interpolation);
@@ -26,6 +36,7 @@ std::unique_ptr<nn::Backbone> make_backbone(const BackboneConfig& c) {
     o.cell = c.cell;
     o.orientation_sigma = c.orientation_sigma;
     o.orientation_weight = c.orientation_weight;
+    o.orientation_harmonics = c.orientation_harmonics;
     return std::make_unique<OrientedGradientBackbone>(o);
   }
   nn::Dinov2Options o;

@@ -3,6 +3,7 @@
 // runtime config), and the backbone factory.
 #include <memory>
 #include <string>
+#include <vector>
 
 #include "core/config.h"
 #include "deploy/perception/target_tracker.h"
@@ -15,6 +16,7 @@ struct BackboneConfig {
   // oriented_gradients
   double cell = 10.0, orientation_sigma = 12.0;
   double orientation_weight = 0.0;  // see OrientedGradientOptions
+  std::vector<int> orientation_harmonics = {1};
   // dinov2_vits14: a safetensors file (Hugging Face facebook/dinov2-small or original layout)
   std::string weights;
   std::string interpolation = "original";  // position-embedding resampling: "original" or "huggingface"
