@@ -12,7 +12,8 @@ namespace wm::testing {
 // `env` is prepended to the command line ("VAR=value "); output is captured in `capture_path`.
 inline std::string run_cli(const std::string& args, int* code, const std::string& capture_path,
                            const std::string& env = "") {
-  const int rc = std::system((env + std::string(WMVS_CLI) + " " + args + " > " + capture_path + " 2>&1").c_str());
+  const int rc =
+      std::system((env + std::string(WMVS_CLI) + " " + args + " > " + capture_path + " 2>&1").c_str());
   *code = WIFEXITED(rc) ? WEXITSTATUS(rc) : WIFSIGNALED(rc) ? 128 + WTERMSIG(rc) : -1;
   std::ifstream in(capture_path);
   return std::string(std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>());

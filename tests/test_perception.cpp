@@ -156,7 +156,8 @@ TEST(OrientedGradients, OrientationPartTurnsWithTheImageAndKeepsTheHistogram) {
   // Image y points down: a counter-clockwise rotation on screen is −35° in these angles, or +35°
   // depending on the warp's convention; the magnitude is what matters.
   EXPECT_NEAR(std::abs(std::remainder(after - before, 2 * M_PI)), 35.0 * M_PI / 180, 6.0 * M_PI / 180);
-  EXPECT_THROW(OrientedGradientBackbone(OrientedGradientOptions{10, 12, 16, 0.2, 1.0}), std::invalid_argument);
+  EXPECT_THROW(OrientedGradientBackbone(OrientedGradientOptions{10, 12, 16, 0.2, 1.0}),
+               std::invalid_argument);
 
   // Harmonics 1 and 4: 132-D, the 4th-harmonic pair turns by 4 × 35° (mod 360°).
   o.orientation_harmonics = {1, 4};
@@ -167,9 +168,9 @@ TEST(OrientedGradients, OrientationPartTurnsWithTheImageAndKeepsTheHistogram) {
   ASSERT_EQ(h0.dim, 132);
   const double k1 = std::atan2(h0.cell(cell)[129], h0.cell(cell)[128]);
   EXPECT_NEAR(k1, before, 1e-5);
-  const double turn4 = std::remainder(std::atan2(h1.cell(cell)[131], h1.cell(cell)[130]) -
-                                          std::atan2(h0.cell(cell)[131], h0.cell(cell)[130]),
-                                      2 * M_PI);
+  const double turn4 = std::remainder(
+      std::atan2(h1.cell(cell)[131], h1.cell(cell)[130]) - std::atan2(h0.cell(cell)[131], h0.cell(cell)[130]),
+      2 * M_PI);
   EXPECT_NEAR(std::abs(std::remainder(turn4 - 4 * (after - before), 2 * M_PI)), 0.0, 1e-3);
   o.orientation_harmonics = {};
   EXPECT_THROW(OrientedGradientBackbone{o}, std::invalid_argument);

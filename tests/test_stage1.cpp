@@ -66,8 +66,8 @@ const std::string& features_path() {
     std::atomic<bool> stop{false};
     train::collect(cfg, *w, stop, {});
     w->close();
-    EXPECT_TRUE(data::label_dataset(data::load_label_config(kSource + "/configs/label/tiny.json"), raw, out, false,
-                                    stop, {}));
+    EXPECT_TRUE(data::label_dataset(data::load_label_config(kSource + "/configs/label/tiny.json"), raw, out,
+                                    false, stop, {}));
     fs::rename(raw, fixture / "raw_moved_away.h5");
     std::ofstream(stamp) << "ok\n";
     return out;
@@ -77,16 +77,29 @@ const std::string& features_path() {
 
 // A Stage 1 config with tiny sizes; `patch` edits it before it is written.
 std::string write_config(const std::string& name, const std::function<void(nlohmann::json&)>& patch = {}) {
-  nlohmann::json c = {
-      {"stage", 1},
-      {"out", (dir() / ("run_" + name)).string()},
-      {"data", {{"features", features_path()}, {"backbone", "oriented_gradients"}}},
-      {"model", {{"latent", 16}, {"layers", 1}, {"heads", 2}, {"ff", 32}, {"history", 10},
-                 {"adapter_widths", {8, 16}}, {"groups", 4}, {"dynamics_hidden", 32}, {"error_hidden", 16}}},
-      {"loss", {{"lambda_e", 1.0}, {"lambda_f", 0.5}}},
-      {"optim", {{"lr", 3e-3}, {"warmup_steps", 2}, {"min_lr", 1e-5}}},
-      {"train", {{"batch", 16}, {"windows_per_run", 4}, {"max_epochs", 3}, {"patience", 5},
-                 {"checkpoint_every_steps", 3}, {"seed", 5}, {"hindsight_goals", 0.5}}}};
+  nlohmann::json c = {{"stage", 1},
+                      {"out", (dir() / ("run_" + name)).string()},
+                      {"data", {{"features", features_path()}, {"backbone", "oriented_gradients"}}},
+                      {"model",
+                       {{"latent", 16},
+                        {"layers", 1},
+                        {"heads", 2},
+                        {"ff", 32},
+                        {"history", 10},
+                        {"adapter_widths", {8, 16}},
+                        {"groups", 4},
+                        {"dynamics_hidden", 32},
+                        {"error_hidden", 16}}},
+                      {"loss", {{"lambda_e", 1.0}, {"lambda_f", 0.5}}},
+                      {"optim", {{"lr", 3e-3}, {"warmup_steps", 2}, {"min_lr", 1e-5}}},
+                      {"train",
+                       {{"batch", 16},
+                        {"windows_per_run", 4},
+                        {"max_epochs", 3},
+                        {"patience", 5},
+                        {"checkpoint_every_steps", 3},
+                        {"seed", 5},
+                        {"hindsight_goals", 0.5}}}};
   if (patch) patch(c);
   const std::string path = (dir() / (name + ".json")).string();
   std::ofstream(path) << c.dump(2);
@@ -172,10 +185,12 @@ TEST(Stage1Windows, HindsightGoalsRelabelRelativeToTheGoalFrame) {
   const double r = b.e_t.data<float>()[3] * set.sigma[3];
   EXPECT_GT(r, -M_PI - 1e-6);
   EXPECT_LE(r, M_PI + 1e-6);
-  EXPECT_NEAR(std::remainder((a.e_t.data<float>()[3] - d.e[size_t(j) * 4 + 3]) * set.sigma[3] - r, 2 * M_PI), 0, 1e-5);
+  EXPECT_NEAR(std::remainder((a.e_t.data<float>()[3] - d.e[size_t(j) * 4 + 3]) * set.sigma[3] - r, 2 * M_PI),
+              0, 1e-5);
   // The goal image is frame j's adapter input.
   const int64_t g = b.goal_rows.values[0];
-  EXPECT_EQ(b.images.data<float>()[g * set.channels * 1024 + 7], half_to_float(d.inputs[size_t(j) * set.channels * 1024 + 7]));
+  EXPECT_EQ(b.images.data<float>()[g * set.channels * 1024 + 7],
+            half_to_float(d.inputs[size_t(j) * set.channels * 1024 + 7]));
   // Every window of an epoch appears exactly once, whatever the goals.
   const auto batches = epoch_batches(set, 16, 4, 9, 2, 0.5);
   size_t n = 0, hindsight = 0;
@@ -200,7 +215,8 @@ TEST(Stage1Loss, GradientMatchesFiniteDifferencesInFloat64) {
   nn::WorldModel model(tiny_model(), 1);
   model.to(DType::F64);
   WindowBatch b = make_batch(set, {{0, 0, -1}, {0, 4, -1}, {1, 2, 3}}, 10);
-  for (Tensor* t : {&b.images, &b.q, &b.a_prev, &b.dt, &b.q_t, &b.a_t, &b.dt_t, &b.e_t, &b.e_tp1, &b.m_t, &b.m_tp1})
+  for (Tensor* t :
+       {&b.images, &b.q, &b.a_prev, &b.dt, &b.q_t, &b.a_t, &b.dt_t, &b.e_t, &b.e_tp1, &b.m_t, &b.m_tp1})
     *t = t->to(DType::F64);
   const Stage1LossConfig cfg;
   // Parameters from every part the loss reaches: adapter, encoder, dynamics, error head.
@@ -220,7 +236,8 @@ TEST(Stage1Loss, GradientMatchesFiniteDifferencesInFloat64) {
   model.zero_grad();
   stage1_forward(model, b, cfg, target).loss.backward();
   for (size_t i = 0; i < wrt.size(); ++i)
-    EXPECT_EQ(0, std::memcmp(analytic[i].raw_data(), wrt[i].grad().raw_data(), size_t(analytic[i].numel()) * 8));
+    EXPECT_EQ(0,
+              std::memcmp(analytic[i].raw_data(), wrt[i].grad().raw_data(), size_t(analytic[i].numel()) * 8));
   model.zero_grad();
   EXPECT_TRUE(wm::testing::gradcheck([&] { return stage1_forward(model, b, cfg, target).loss; }, wrt,
                                      {1e-6, 1e-7, 1e-4}));
@@ -233,8 +250,11 @@ TEST(Stage1Loss, WeightsSwitchTermsAndMasksSilenceInvalidLabels) {
   Stage1LossConfig full, no_next = full, none = full;
   no_next.lambda_f = 0, none.lambda_e = none.lambda_f = 0;
   const Stage1Outputs o = stage1_forward(model, b, full);
-  EXPECT_NEAR(o.loss.item(), o.l_z_smooth_l1.item() + o.l_z_cosine.item() + o.l_e_current.item() + 0.5 * o.l_e_next.item(), 1e-6);
-  EXPECT_NEAR(stage1_forward(model, b, no_next).loss.item(), o.l_z_smooth_l1.item() + o.l_z_cosine.item() + o.l_e_current.item(), 1e-6);
+  EXPECT_NEAR(o.loss.item(),
+              o.l_z_smooth_l1.item() + o.l_z_cosine.item() + o.l_e_current.item() + 0.5 * o.l_e_next.item(),
+              1e-6);
+  EXPECT_NEAR(stage1_forward(model, b, no_next).loss.item(),
+              o.l_z_smooth_l1.item() + o.l_z_cosine.item() + o.l_e_current.item(), 1e-6);
   EXPECT_NEAR(stage1_forward(model, b, none).loss.item(), o.l_z_smooth_l1.item() + o.l_z_cosine.item(), 1e-6);
   // A label whose mask is 0 does not count, whatever its value.
   WindowBatch poisoned = b;
@@ -244,7 +264,8 @@ TEST(Stage1Loss, WeightsSwitchTermsAndMasksSilenceInvalidLabels) {
   WindowBatch dropped = poisoned;
   dropped.e_t = b.e_t.clone();
   dropped.m_t = poisoned.m_t;
-  EXPECT_EQ(stage1_forward(model, poisoned, full).loss.item(), stage1_forward(model, dropped, full).loss.item());
+  EXPECT_EQ(stage1_forward(model, poisoned, full).loss.item(),
+            stage1_forward(model, dropped, full).loss.item());
 }
 
 // Nothing but model inputs and labels reaches a batch: poisoning every other field of the feature file
@@ -268,14 +289,19 @@ TEST(Stage1Inputs, PoisonedDiagnosticsAndGroundTruthNeverReachTheLoss) {
   a.sigma = b.sigma = reader->info().sigma;
   a.channels = b.channels = 33, a.size = b.size = 32;
   a.trajectories.push_back(ModelData::from_features(clean, index, ActionSource::kFiniteDifference, a.sigma));
-  b.trajectories.push_back(ModelData::from_features(poisoned, index, ActionSource::kFiniteDifference, b.sigma));
+  b.trajectories.push_back(
+      ModelData::from_features(poisoned, index, ActionSource::kFiniteDifference, b.sigma));
   std::vector<WindowRef> w;
   for (const WindowRef& r : a.all_windows()) w.push_back(r);
   const WindowBatch x = make_batch(a, w, 10), y = make_batch(b, w, 10);
   nn::WorldModel model(tiny_model(), 4);
   EXPECT_EQ(stage1_forward(model, x, {}).loss.item(), stage1_forward(model, y, {}).loss.item());
-  for (const auto& [p, q] : std::vector<std::pair<Tensor, Tensor>>{
-           {x.images, y.images}, {x.q, y.q}, {x.a_prev, y.a_prev}, {x.dt, y.dt}, {x.e_t, y.e_t}, {x.e_tp1, y.e_tp1}})
+  for (const auto& [p, q] : std::vector<std::pair<Tensor, Tensor>>{{x.images, y.images},
+                                                                   {x.q, y.q},
+                                                                   {x.a_prev, y.a_prev},
+                                                                   {x.dt, y.dt},
+                                                                   {x.e_t, y.e_t},
+                                                                   {x.e_tp1, y.e_tp1}})
     EXPECT_EQ(0, std::memcmp(p.raw_data(), q.raw_data(), size_t(p.numel()) * 4));
 }
 
@@ -287,7 +313,8 @@ TEST(Stage1Train, SameSeedSameWeightsAndAKilledRunResumesExactly) {
   log = cli("train --config " + cfg + " --out " + fresh("b"), &code);
   ASSERT_EQ(code, 0) << log;
   expect_same_tensors((dir() / "a/best.safetensors").string(), (dir() / "b/best.safetensors").string());
-  expect_same_tensors((dir() / "a/checkpoint.safetensors").string(), (dir() / "b/checkpoint.safetensors").string());
+  expect_same_tensors((dir() / "a/checkpoint.safetensors").string(),
+                      (dir() / "b/checkpoint.safetensors").string());
   EXPECT_TRUE(fs::exists(dir() / "a/curves.png"));
 
   // Killed (SIGKILL) right after step 5: the last checkpoint is at step 3, mid-epoch.
@@ -301,7 +328,8 @@ TEST(Stage1Train, SameSeedSameWeightsAndAKilledRunResumesExactly) {
   ASSERT_EQ(code, 0) << log;
   expect_same_tensors((dir() / "a/checkpoint.safetensors").string(), c + "/checkpoint.safetensors");
   expect_same_tensors((dir() / "a/best.safetensors").string(), c + "/best.safetensors");
-  EXPECT_EQ(wm::testing::read_file((dir() / "a/metrics.jsonl").string()), wm::testing::read_file(c + "/metrics.jsonl"));
+  EXPECT_EQ(wm::testing::read_file((dir() / "a/metrics.jsonl").string()),
+            wm::testing::read_file(c + "/metrics.jsonl"));
   // A finished run resumed again does nothing and changes nothing.
   const std::string before = wm::testing::read_file(c + "/checkpoint.safetensors");
   log = cli("train --config " + cfg + " --out " + c + " --resume", &code);
@@ -317,12 +345,15 @@ TEST(Stage1Train, SameSeedSameWeightsAndAKilledRunResumesExactly) {
             wm::testing::read_file((dir() / "d/best.safetensors").string()));
 
   // Evaluation: a report whose baseline numbers match an independent computation from the feature file.
-  const std::string md_log = cli("eval --config " + cfg + " --out " + (dir() / "a").string() + " --split test", &code);
+  const std::string md_log =
+      cli("eval --config " + cfg + " --out " + (dir() / "a").string() + " --split test", &code);
   ASSERT_EQ(code, 0) << md_log;
   EXPECT_NE(md_log.find("no change"), std::string::npos);
-  const nlohmann::json r = nlohmann::json::parse(wm::testing::read_file((dir() / "a/eval_test.json").string()));
+  const nlohmann::json r =
+      nlohmann::json::parse(wm::testing::read_file((dir() / "a/eval_test.json").string()));
   auto reader = data::FeatureDatasetReader::open(features_path());
-  const TrajectorySet test = TrajectorySet::load(*reader, reader->info().split.test, ActionSource::kFiniteDifference);
+  const TrajectorySet test =
+      TrajectorySet::load(*reader, reader->info().split.test, ActionSource::kFiniteDifference);
   double sum = 0;
   int64_t n = 0;
   for (const ModelData& d : test.trajectories)
@@ -339,23 +370,36 @@ TEST(Stage1Train, SameSeedSameWeightsAndAKilledRunResumesExactly) {
 
 TEST(Stage1Train, BadConfigsAndMismatchedDataAreRefusedWithTheReason) {
   int code = 0;
-  std::string log = cli("train --config " + write_config("typo", [](nlohmann::json& j) { j["train"]["patiance"] = 3; }), &code);
+  std::string log = cli(
+      "train --config " + write_config("typo", [](nlohmann::json& j) { j["train"]["patiance"] = 3; }), &code);
   EXPECT_NE(code, 0);
   EXPECT_NE(log.find("patiance"), std::string::npos) << log;
-  log = cli("train --config " + write_config("bb", [](nlohmann::json& j) { j["data"]["backbone"] = "dinov2_vits14"; }), &code);
+  log = cli("train --config " +
+                write_config("bb", [](nlohmann::json& j) { j["data"]["backbone"] = "dinov2_vits14"; }),
+            &code);
   EXPECT_NE(code, 0);
   EXPECT_NE(log.find("dinov2_vits14"), std::string::npos) << log;
   EXPECT_NE(log.find("oriented_gradients"), std::string::npos) << log;
-  log = cli("train --config " + write_config("sigma", [](nlohmann::json& j) { j["data"]["sigma"] = {0.1, 0.1, 0.1, 0.1}; }), &code);
+  log = cli("train --config " + write_config("sigma",
+                                             [](nlohmann::json& j) {
+                                               j["data"]["sigma"] = {0.1, 0.1, 0.1, 0.1};
+                                             }),
+            &code);
   EXPECT_NE(code, 0);
   EXPECT_NE(log.find("σ"), std::string::npos) << log;
-  log = cli("train --config " + write_config("chan", [](nlohmann::json& j) { j["model"]["in_channels"] = 34; }), &code);
+  log =
+      cli("train --config " + write_config("chan", [](nlohmann::json& j) { j["model"]["in_channels"] = 34; }),
+          &code);
   EXPECT_NE(code, 0);  // not a config key: sizes of the data are not the config's to choose
   EXPECT_NE(log.find("in_channels"), std::string::npos) << log;
-  log = cli("train --config " + write_config("heads", [](nlohmann::json& j) { j["model"]["heads"] = 3; }), &code);
+  log = cli("train --config " + write_config("heads", [](nlohmann::json& j) { j["model"]["heads"] = 3; }),
+            &code);
   EXPECT_NE(code, 0);
   EXPECT_NE(log.find("heads"), std::string::npos) << log;
-  log = cli("train --config " + write_config("nofile", [](nlohmann::json& j) { j["data"]["features"] = "/nonexistent/f.h5"; }), &code);
+  log =
+      cli("train --config " +
+              write_config("nofile", [](nlohmann::json& j) { j["data"]["features"] = "/nonexistent/f.h5"; }),
+          &code);
   EXPECT_NE(code, 0);
   EXPECT_NE(log.find("/nonexistent/f.h5"), std::string::npos) << log;
 
@@ -375,7 +419,8 @@ TEST(Stage1Train, BadConfigsAndMismatchedDataAreRefusedWithTheReason) {
   EXPECT_EQ(before, wm::testing::read_file(out + "/checkpoint.safetensors"));
 
   // Weights evaluated against data with another σ / channel map / backbone are refused, naming the field.
-  nlohmann::json stored = {{"backbone", "oriented_gradients_v1(cell=10)"}, {"sigma", {0.1, 0.2, 0.3, 0.4}},
+  nlohmann::json stored = {{"backbone", "oriented_gradients_v1(cell=10)"},
+                           {"sigma", {0.1, 0.2, 0.3, 0.4}},
                            {"channel_map", "00ff"}};
   nlohmann::json actual = stored;
   actual["channel_map"] = "0100";

@@ -24,13 +24,15 @@ void write_text_atomic(const std::string& path, const std::string& text) {
 }
 
 void write_line_plot(const std::string& path, const std::vector<Series>& series, const PlotOptions& o) {
-  const cv::Scalar palette[] = {{180, 119, 31}, {14, 127, 255}, {44, 160, 44}, {40, 39, 214},
-                                {189, 103, 148}, {75, 86, 140}, {194, 119, 227}, {127, 127, 127}};
+  const cv::Scalar palette[] = {{180, 119, 31},  {14, 127, 255}, {44, 160, 44},   {40, 39, 214},
+                                {189, 103, 148}, {75, 86, 140},  {194, 119, 227}, {127, 127, 127}};
   cv::Mat img(o.height, o.width, CV_8UC3, cv::Scalar(255, 255, 255));
   const int left = 80, right = 20, top = 40, bottom = 60;
   double x0 = INFINITY, x1 = -INFINITY, y0 = INFINITY, y1 = -INFINITY;
   auto ty = [&](double y) { return o.log_y ? std::log10(y) : y; };
-  auto usable = [&](double x, double y) { return std::isfinite(x) && std::isfinite(y) && (!o.log_y || y > 0); };
+  auto usable = [&](double x, double y) {
+    return std::isfinite(x) && std::isfinite(y) && (!o.log_y || y > 0);
+  };
   for (const Series& s : series)
     for (size_t i = 0; i < s.x.size() && i < s.y.size(); ++i)
       if (usable(s.x[i], s.y[i])) {
@@ -60,7 +62,8 @@ void write_line_plot(const std::string& path, const std::vector<Series>& series,
     cv::putText(img, buf, {xp - 12, top + h + 18}, font, 0.4, cv::Scalar(0, 0, 0), 1, cv::LINE_AA);
   }
   cv::putText(img, o.title, {left, 25}, font, 0.55, cv::Scalar(0, 0, 0), 1, cv::LINE_AA);
-  cv::putText(img, o.x_label, {left + w / 2 - 30, o.height - 15}, font, 0.45, cv::Scalar(0, 0, 0), 1, cv::LINE_AA);
+  cv::putText(img, o.x_label, {left + w / 2 - 30, o.height - 15}, font, 0.45, cv::Scalar(0, 0, 0), 1,
+              cv::LINE_AA);
   cv::putText(img, o.y_label + (o.log_y ? " (log)" : ""), {4, top - 8}, font, 0.45, cv::Scalar(0, 0, 0), 1,
               cv::LINE_AA);
   for (size_t k = 0; k < series.size(); ++k) {
@@ -84,7 +87,8 @@ void write_line_plot(const std::string& path, const std::vector<Series>& series,
   write_text_atomic(path, std::string(png.begin(), png.end()));
 }
 
-bool plot_training_curves(const std::string& metrics_path, const std::string& png_path, const std::string& title) {
+bool plot_training_curves(const std::string& metrics_path, const std::string& png_path,
+                          const std::string& title) {
   std::ifstream in(metrics_path);
   if (!in) return false;
   Series train{"training loss (epoch mean)", {}, {}}, val{"validation objective", {}, {}},
@@ -101,7 +105,8 @@ bool plot_training_curves(const std::string& metrics_path, const std::string& pn
     const double e = double(j.value("epoch", 0)) + 1;
     train.x.push_back(e), train.y.push_back(j.value("train_loss", NAN));
     val.x.push_back(e), val.y.push_back(j.value("val_objective", NAN));
-    if (j.contains("val_next_error_mae")) next.x.push_back(e), next.y.push_back(j.value("val_next_error_mae", NAN));
+    if (j.contains("val_next_error_mae"))
+      next.x.push_back(e), next.y.push_back(j.value("val_next_error_mae", NAN));
   }
   if (train.x.empty()) return false;
   std::vector<Series> s = {train, val};

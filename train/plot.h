@@ -21,7 +21,8 @@ void write_line_plot(const std::string& path, const std::vector<Series>& series,
 
 // The training curves of a run directory's metrics.jsonl: per-epoch training loss and validation
 // objective (log scale), plus the step losses smoothed. Returns false when the file has no epoch yet.
-bool plot_training_curves(const std::string& metrics_path, const std::string& png_path, const std::string& title);
+bool plot_training_curves(const std::string& metrics_path, const std::string& png_path,
+                          const std::string& title);
 
 // Writes text atomically next to its final path.
 void write_text_atomic(const std::string& path, const std::string& text);

@@ -50,9 +50,10 @@ DataConfig read_data_config(ConfigReader& r) {
       if (!(s[i] > 0)) r.fail("sigma", "every component must be positive");
     d.sigma = std::array<double, 4>{s[0], s[1], s[2], s[3]};
   }
-  d.action = r.choice("action", {"finite_difference", "logged_velocity"}, "finite_difference") == "logged_velocity"
-                 ? ActionSource::kLoggedVelocity
-                 : ActionSource::kFiniteDifference;
+  d.action =
+      r.choice("action", {"finite_difference", "logged_velocity"}, "finite_difference") == "logged_velocity"
+          ? ActionSource::kLoggedVelocity
+          : ActionSource::kFiniteDifference;
   r.finish();
   return d;
 }
@@ -81,7 +82,8 @@ LoopConfig read_loop_config(ConfigReader& r) {
   l.hindsight_goals = r.number_in("hindsight_goals", 0.0, 1.0, l.hindsight_goals);
   l.max_epochs = r.integer_in("max_epochs", 1, int64_t(1) << 30, l.max_epochs);
   l.patience = r.integer_in("patience", 1, int64_t(1) << 30, l.patience);
-  l.checkpoint_every_steps = r.integer_in("checkpoint_every_steps", 1, int64_t(1) << 40, l.checkpoint_every_steps);
+  l.checkpoint_every_steps =
+      r.integer_in("checkpoint_every_steps", 1, int64_t(1) << 40, l.checkpoint_every_steps);
   l.max_steps = r.integer_in("max_steps", 0, int64_t(1) << 40, l.max_steps);
   l.validation_batch = r.integer_in("validation_batch", 1, 1 << 16, l.validation_batch);
   l.seed = uint64_t(r.integer_in("seed", 0, int64_t(1) << 62, 0));
@@ -95,7 +97,8 @@ nn::WorldModelConfig read_world_model_config(ConfigReader& r) {
   c.latent = r.integer_in("latent", 1, 1 << 14, c.latent);
   c.layers = int(r.integer_in("layers", 1, 256, c.layers));
   c.heads = int(r.integer_in("heads", 1, 256, c.heads));
-  if (c.latent % c.heads) r.fail("heads", "latent (" + std::to_string(c.latent) + ") must be divisible by heads");
+  if (c.latent % c.heads)
+    r.fail("heads", "latent (" + std::to_string(c.latent) + ") must be divisible by heads");
   c.ff = r.integer_in("ff", 1, 1 << 16, c.ff);
   c.history = int(r.integer_in("history", 0, 1000, c.history));
   if (r.has("adapter_widths")) {

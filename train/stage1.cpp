@@ -20,8 +20,9 @@ namespace fs = std::filesystem;
 Stage1Config parse_stage1_config(ConfigReader& root, const nlohmann::json& raw) {
   Stage1Config c;
   c.path = root.where();
-  if (root.integer("stage") != 1) root.fail("stage", "this is a Stage 1 command; the config says stage " +
-                                                         std::to_string(root.integer("stage")));
+  if (root.integer("stage") != 1)
+    root.fail("stage",
+              "this is a Stage 1 command; the config says stage " + std::to_string(root.integer("stage")));
   c.out = root.string("out");
   ConfigReader data = root.child("data");
   c.data = read_data_config(data);
@@ -70,31 +71,36 @@ nlohmann::json dataset_fingerprint(const data::FeatureInfo& info) {
 void check_dataset(const DataConfig& data, const nn::WorldModelConfig& model, const data::FeatureInfo& info,
                    const std::string& path) {
   const std::string& id = info.backbone;
-  const bool backbone_ok = id == data.backbone || (id.rfind(data.backbone, 0) == 0 && id.size() > data.backbone.size() &&
-                                                   (id[data.backbone.size()] == '_' || id[data.backbone.size()] == '('));
+  const bool backbone_ok =
+      id == data.backbone || (id.rfind(data.backbone, 0) == 0 && id.size() > data.backbone.size() &&
+                              (id[data.backbone.size()] == '_' || id[data.backbone.size()] == '('));
   if (!backbone_ok)
     throw std::runtime_error(path + ": labeled with backbone '" + id + "', the config's data.backbone is '" +
                              data.backbone + "'");
-  if (!info.has_sigma) throw std::runtime_error(path + ": has no σ (labeling did not finish; wmvs label --resume)");
+  if (!info.has_sigma)
+    throw std::runtime_error(path + ": has no σ (labeling did not finish; wmvs label --resume)");
   if (data.sigma) {
     for (int i = 0; i < 4; ++i)
       if (std::abs(info.sigma[i] - (*data.sigma)[i]) > 1e-6 * std::abs((*data.sigma)[i])) {
         char msg[256];
-        std::snprintf(msg, sizeof msg, ": σ = [%.6g, %.6g, %.6g, %.6g], the config's data.sigma = [%.6g, %.6g, %.6g, %.6g]",
+        std::snprintf(msg, sizeof msg,
+                      ": σ = [%.6g, %.6g, %.6g, %.6g], the config's data.sigma = [%.6g, %.6g, %.6g, %.6g]",
                       info.sigma[0], info.sigma[1], info.sigma[2], info.sigma[3], (*data.sigma)[0],
                       (*data.sigma)[1], (*data.sigma)[2], (*data.sigma)[3]);
         throw std::runtime_error(path + msg);
       }
   }
-  const int64_t channels = info.channel_map.dim > 0
-                               ? int64_t(info.channel_map.components.size() / size_t(info.channel_map.dim)) + 1
-                               : 0;
+  const int64_t channels =
+      info.channel_map.dim > 0
+          ? int64_t(info.channel_map.components.size() / size_t(info.channel_map.dim)) + 1
+          : 0;
   if (channels != model.in_channels)
     throw std::runtime_error(path + ": the channel map gives " + std::to_string(channels) +
                              "-channel adapter inputs, the model takes " + std::to_string(model.in_channels));
 }
 
-std::string features_path(const DataConfig& data, const StageRunOptions& run, const std::string& config_path) {
+std::string features_path(const DataConfig& data, const StageRunOptions& run,
+                          const std::string& config_path) {
   const std::string p = run.features.empty() ? data.features : run.features;
   if (p.empty())
     throw std::runtime_error(config_path + ": no data.features in the config and no --features given");
@@ -109,9 +115,11 @@ namespace {
 
 class Stage1Task : public TrainingTask {
  public:
-  Stage1Task(nn::WorldModel& model, const TrajectorySet& train, const TrajectorySet& val, const Stage1Config& cfg)
+  Stage1Task(nn::WorldModel& model, const TrajectorySet& train, const TrajectorySet& val,
+             const Stage1Config& cfg)
       : model_(model), train_(train), val_(val), cfg_(cfg) {
-    batches_ = epoch_batches(train_, cfg_.loop.batch, cfg_.loop.windows_per_run, cfg_.loop.seed, 0, cfg_.loop.hindsight_goals);
+    batches_ = epoch_batches(train_, cfg_.loop.batch, cfg_.loop.windows_per_run, cfg_.loop.seed, 0,
+                             cfg_.loop.hindsight_goals);
   }
   nn::Module& trained_module() override { return model_; }
   int64_t batches_per_epoch() const override { return int64_t(batches_.size()); }
@@ -145,7 +153,8 @@ class Stage1Task : public TrainingTask {
       for (int64_t s = 0; s < b.B; ++s) {
         cur_count += 4 * m0[s], next_count += 4 * m1[s];
         if (m1[s] > 0)
-          for (int c = 0; c < 4; ++c) abs_next += std::abs(e1.data<float>()[s * 4 + c] - b.e_tp1.data<float>()[s * 4 + c]);
+          for (int c = 0; c < 4; ++c)
+            abs_next += std::abs(e1.data<float>()[s * 4 + c] - b.e_tp1.data<float>()[s * 4 + c]);
       }
       sl1 += o.l_z_smooth_l1.item() * B, cos += o.l_z_cosine.item() * B, n += B;
       e_cur += o.l_e_current.item() * cur_count, n_cur += cur_count;
@@ -155,7 +164,10 @@ class Stage1Task : public TrainingTask {
     sl1 /= n, cos /= n;
     e_cur = n_cur > 0 ? e_cur / n_cur : 0, e_next = n_next > 0 ? e_next / n_next : 0;
     mae_next = n_next > 0 ? mae_next / n_next : 0;
-    out = {{"l_z_smooth_l1", sl1}, {"l_z_cosine", cos}, {"l_e_current", e_cur}, {"l_e_next", e_next},
+    out = {{"l_z_smooth_l1", sl1},
+           {"l_z_cosine", cos},
+           {"l_e_current", e_cur},
+           {"l_e_next", e_next},
            {"next_error_mae", mae_next}};
     return (cfg_.loss.latent ? sl1 + cos : 0.0) + cfg_.loss.lambda_e * e_cur + cfg_.loss.lambda_f * e_next;
   }
@@ -177,14 +189,14 @@ TrainResult train_stage1(const Stage1Config& cfg, const StageRunOptions& run) {
   const data::FeatureInfo& info = reader->info();
   check_dataset(cfg.data, cfg.model, info, features);
   if (info.split.train.empty() || info.split.val.empty())
-    throw std::runtime_error(features + ": Stage 1 needs training and validation trajectories; the split has " +
-                             std::to_string(info.split.train.size()) + " and " +
-                             std::to_string(info.split.val.size()));
+    throw std::runtime_error(
+        features + ": Stage 1 needs training and validation trajectories; the split has " +
+        std::to_string(info.split.train.size()) + " and " + std::to_string(info.split.val.size()));
   const TrajectorySet train = TrajectorySet::load(*reader, info.split.train, cfg.data.action);
   const TrajectorySet val = TrajectorySet::load(*reader, info.split.val, cfg.data.action);
   if (train.channels != cfg.model.in_channels)
-    throw std::runtime_error(features + ": inputs have " + std::to_string(train.channels) + " channels, the model " +
-                             std::to_string(cfg.model.in_channels));
+    throw std::runtime_error(features + ": inputs have " + std::to_string(train.channels) +
+                             " channels, the model " + std::to_string(cfg.model.in_channels));
   nn::WorldModel model(cfg.model, cfg.loop.seed);
   Stage1Task task(model, train, val, cfg);
   TrainerOptions o;
@@ -197,12 +209,15 @@ TrainResult train_stage1(const Stage1Config& cfg, const StageRunOptions& run) {
   o.stop = run.stop;
   o.show_progress = run.show_progress;
   if (run.show_progress)
-    std::fprintf(stderr, "stage1: %lld parameters; %zu training trajectories (%lld windows, %lld batches/epoch), %zu validation\n",
+    std::fprintf(stderr,
+                 "stage1: %lld parameters; %zu training trajectories (%lld windows, %lld batches/epoch), %zu "
+                 "validation\n",
                  (long long)model.num_parameters(), train.trajectories.size(),
-                 (long long)train.all_windows().size(), (long long)task.batches_per_epoch(), val.trajectories.size());
+                 (long long)train.all_windows().size(), (long long)task.batches_per_epoch(),
+                 val.trajectories.size());
   const TrainResult r = run_training(task, o);
-  plot_training_curves((fs::path(o.run_dir) / "metrics.jsonl").string(), (fs::path(o.run_dir) / "curves.png").string(),
-                       "Stage 1: " + cfg.path);
+  plot_training_curves((fs::path(o.run_dir) / "metrics.jsonl").string(),
+                       (fs::path(o.run_dir) / "curves.png").string(), "Stage 1: " + cfg.path);
   return r;
 }
 
@@ -211,23 +226,26 @@ void load_stage1_weights(nn::WorldModel& model, const std::string& path, const S
   if (!fs::exists(path)) throw std::runtime_error(path + ": no such file (train the stage first)");
   const SafetensorsFile f = load_safetensors(path);
   const CheckpointMeta meta = read_checkpoint_meta(f.metadata, path);
-  if (meta.stage != "stage1") throw std::runtime_error(path + ": " + meta.stage + " weights, expected stage1");
-  if (meta.config.value("model", nlohmann::json::object()) != cfg.identity.value("model", nlohmann::json::object()))
-    throw std::runtime_error(path + ": trained with model sizes " + meta.config.value("model", nlohmann::json()).dump() +
-                             ", the config " + cfg.path + " says " + cfg.identity.value("model", nlohmann::json()).dump());
+  if (meta.stage != "stage1")
+    throw std::runtime_error(path + ": " + meta.stage + " weights, expected stage1");
+  if (meta.config.value("model", nlohmann::json::object()) !=
+      cfg.identity.value("model", nlohmann::json::object()))
+    throw std::runtime_error(path + ": trained with model sizes " +
+                             meta.config.value("model", nlohmann::json()).dump() + ", the config " +
+                             cfg.path + " says " + cfg.identity.value("model", nlohmann::json()).dump());
   check_fingerprint(meta.fingerprint, fingerprint, path);
   model.load_state_dict(f, true);
 }
 
-nlohmann::json evaluate_stage1_run(const Stage1Config& cfg, const StageRunOptions& run, const std::string& split,
-                                   std::string* markdown) {
+nlohmann::json evaluate_stage1_run(const Stage1Config& cfg, const StageRunOptions& run,
+                                   const std::string& split, std::string* markdown) {
   if (cfg.loop.threads > 0) omp_set_num_threads(cfg.loop.threads);
   const std::string features = features_path(cfg.data, run, cfg.path);
   const auto reader = data::FeatureDatasetReader::open(features);
   const data::FeatureInfo& info = reader->info();
   check_dataset(cfg.data, cfg.model, info, features);
-  const std::vector<int64_t>* indices = split == "train" ? &info.split.train
-                                        : split == "val" ? &info.split.val
+  const std::vector<int64_t>* indices = split == "train"  ? &info.split.train
+                                        : split == "val"  ? &info.split.val
                                         : split == "test" ? &info.split.test
                                                           : nullptr;
   if (!indices) throw std::invalid_argument("--split must be train, val or test, got '" + split + "'");

@@ -53,8 +53,8 @@ TrainResult train_stage1(const Stage1Config& cfg, const StageRunOptions& run);
 // Loads <run>/best.safetensors (refusing weights of another stage, config or dataset), evaluates it on
 // `split` ("train", "val" or "test") and writes eval_<split>.md / .json into the run directory. Returns the
 // JSON report; `markdown` receives the Markdown one.
-nlohmann::json evaluate_stage1_run(const Stage1Config& cfg, const StageRunOptions& run, const std::string& split,
-                                   std::string* markdown);
+nlohmann::json evaluate_stage1_run(const Stage1Config& cfg, const StageRunOptions& run,
+                                   const std::string& split, std::string* markdown);
 // Loads best weights into a model built from the config, checking the file's metadata against it.
 void load_stage1_weights(nn::WorldModel& model, const std::string& path, const Stage1Config& cfg,
                          const nlohmann::json& fingerprint);

@@ -42,8 +42,8 @@ struct Mae {
 
 }  // namespace
 
-nlohmann::json evaluate_stage1(const nn::WorldModel& model, const TrajectorySet& split, const TrajectorySet& reference,
-                               const Stage1LossConfig& loss, int64_t batch) {
+nlohmann::json evaluate_stage1(const nn::WorldModel& model, const TrajectorySet& split,
+                               const TrajectorySet& reference, const Stage1LossConfig& loss, int64_t batch) {
   NoGradGuard no_grad;
   // The "predict the mean" baseline: the mean valid label of the reference (training) split.
   std::array<float, 4> mean{};
@@ -70,7 +70,8 @@ nlohmann::json evaluate_stage1(const nn::WorldModel& model, const TrajectorySet&
     z_cos += o.l_z_cosine.item() * double(b.B);
     const Tensor e0 = o.e_hat_t.contiguous(), e1 = o.e_hat_tp1.contiguous();
     for (int64_t s = 0; s < b.B; ++s, ++at)
-      for (int c = 0; c < 4; ++c) e_hat_t[at][c] = e0.data<float>()[s * 4 + c], e_hat_tp1[at][c] = e1.data<float>()[s * 4 + c];
+      for (int c = 0; c < 4; ++c)
+        e_hat_t[at][c] = e0.data<float>()[s * 4 + c], e_hat_tp1[at][c] = e1.data<float>()[s * 4 + c];
   }
   Mae cur_model, cur_mean, next_model, next_no_change, next_mean;
   int64_t sign_n = 0, sign_ok = 0, true_down = 0;
@@ -110,23 +111,35 @@ nlohmann::json evaluate_stage1(const nn::WorldModel& model, const TrajectorySet&
   close_trajectory();
   std::vector<double> sorted = rhos;
   std::sort(sorted.begin(), sorted.end());
-  const double rho_mean = rhos.empty() ? 0 : std::accumulate(rhos.begin(), rhos.end(), 0.0) / double(rhos.size());
+  const double rho_mean =
+      rhos.empty() ? 0 : std::accumulate(rhos.begin(), rhos.end(), 0.0) / double(rhos.size());
   const double rho_median = sorted.empty() ? 0 : sorted[sorted.size() / 2];
   const nlohmann::json nm = next_model.json(), nc = next_no_change.json();
   const double majority = sign_n ? double(std::max(true_down, sign_n - true_down)) / double(sign_n) : 0;
   nlohmann::json r = {
       {"trajectories", split.trajectories.size()},
       {"windows", windows.size()},
-      {"latent", {{"smooth_l1", z_sl1 / double(windows.size())}, {"one_minus_cosine", z_cos / double(windows.size())}}},
-      {"current_error_mae", {{"model", cur_model.json()}, {"mean", cur_mean.json()}, {"samples", cur_model.n}}},
+      {"latent",
+       {{"smooth_l1", z_sl1 / double(windows.size())}, {"one_minus_cosine", z_cos / double(windows.size())}}},
+      {"current_error_mae",
+       {{"model", cur_model.json()}, {"mean", cur_mean.json()}, {"samples", cur_model.n}}},
       {"next_error_mae",
-       {{"model", nm}, {"no_change", nc}, {"mean", next_mean.json()}, {"samples", next_model.n},
-        {"improvement_over_no_change", double(nc["mean"]) > 0 ? 1.0 - double(nm["mean"]) / double(nc["mean"]) : 0.0}}},
-      {"progress_spearman", {{"mean", rho_mean}, {"median", rho_median},
-                             {"min", sorted.empty() ? 0.0 : sorted.front()}, {"trajectories", rhos.size()}}},
-      {"progress_sign_accuracy", {{"model", sign_n ? double(sign_ok) / double(sign_n) : 0.0},
-                                  {"majority_class", majority}, {"samples", sign_n},
-                                  {"true_decrease_share", sign_n ? double(true_down) / double(sign_n) : 0.0}}}};
+       {{"model", nm},
+        {"no_change", nc},
+        {"mean", next_mean.json()},
+        {"samples", next_model.n},
+        {"improvement_over_no_change",
+         double(nc["mean"]) > 0 ? 1.0 - double(nm["mean"]) / double(nc["mean"]) : 0.0}}},
+      {"progress_spearman",
+       {{"mean", rho_mean},
+        {"median", rho_median},
+        {"min", sorted.empty() ? 0.0 : sorted.front()},
+        {"trajectories", rhos.size()}}},
+      {"progress_sign_accuracy",
+       {{"model", sign_n ? double(sign_ok) / double(sign_n) : 0.0},
+        {"majority_class", majority},
+        {"samples", sign_n},
+        {"true_decrease_share", sign_n ? double(true_down) / double(sign_n) : 0.0}}}};
   return r;
 }
 
@@ -134,16 +147,16 @@ std::string stage1_report_markdown(const nlohmann::json& r) {
   std::ostringstream s;
   char buf[512];
   auto row = [&](const char* name, const nlohmann::json& m) {
-    std::snprintf(buf, sizeof buf, "| %s | %.4f | %.4f | %.4f | %.4f | %.4f |\n", name, double(m["dx"]), double(m["dy"]),
-                  double(m["dlog_s"]), double(m["dtheta"]), double(m["mean"]));
+    std::snprintf(buf, sizeof buf, "| %s | %.4f | %.4f | %.4f | %.4f | %.4f |\n", name, double(m["dx"]),
+                  double(m["dy"]), double(m["dlog_s"]), double(m["dtheta"]), double(m["mean"]));
     s << buf;
   };
-  s << "Stage 1 on the " << r.value("split", std::string("?")) << " split: " << r["trajectories"] << " trajectories, "
-    << r["windows"] << " windows";
+  s << "Stage 1 on the " << r.value("split", std::string("?")) << " split: " << r["trajectories"]
+    << " trajectories, " << r["windows"] << " windows";
   if (r.contains("weights")) s << "; weights " << r["weights"].get<std::string>();
   s << ".\n\n";
-  std::snprintf(buf, sizeof buf, "Next latent: smooth-L1 %.5f, 1 − cos %.5f.\n\n", double(r["latent"]["smooth_l1"]),
-                double(r["latent"]["one_minus_cosine"]));
+  std::snprintf(buf, sizeof buf, "Next latent: smooth-L1 %.5f, 1 − cos %.5f.\n\n",
+                double(r["latent"]["smooth_l1"]), double(r["latent"]["one_minus_cosine"]));
   s << buf;
   s << "MAE in σ units (" << r["current_error_mae"]["samples"] << " valid current labels, "
     << r["next_error_mae"]["samples"] << " steps with both labels valid):\n\n";
@@ -153,17 +166,17 @@ std::string stage1_report_markdown(const nlohmann::json& r) {
   row("ê_{t+1} (model)", r["next_error_mae"]["model"]);
   row("e_{t+1}: no change (= e_t)", r["next_error_mae"]["no_change"]);
   row("e_{t+1}: training mean", r["next_error_mae"]["mean"]);
-  std::snprintf(buf, sizeof buf,
-                "\nNext-error MAE vs \"no change\": %+.1f %% (positive = the model is better).\n\n"
-                "Progress: per-trajectory Spearman ρ between d(ê_t) and d(e_t): mean %.3f, median %.3f, min %.3f "
-                "over %d trajectories. Sign of d(ê_{t+1}) − d(ê_t) against the sign of d(e_{t+1}) − d(e_t): "
-                "%.1f %% correct over %lld steps (always guessing the majority sign: %.1f %%).\n",
-                100.0 * double(r["next_error_mae"]["improvement_over_no_change"]),
-                double(r["progress_spearman"]["mean"]), double(r["progress_spearman"]["median"]),
-                double(r["progress_spearman"]["min"]), int(r["progress_spearman"]["trajectories"]),
-                100.0 * double(r["progress_sign_accuracy"]["model"]),
-                (long long)r["progress_sign_accuracy"]["samples"],
-                100.0 * double(r["progress_sign_accuracy"]["majority_class"]));
+  std::snprintf(
+      buf, sizeof buf,
+      "\nNext-error MAE vs \"no change\": %+.1f %% (positive = the model is better).\n\n"
+      "Progress: per-trajectory Spearman ρ between d(ê_t) and d(e_t): mean %.3f, median %.3f, min %.3f "
+      "over %d trajectories. Sign of d(ê_{t+1}) − d(ê_t) against the sign of d(e_{t+1}) − d(e_t): "
+      "%.1f %% correct over %lld steps (always guessing the majority sign: %.1f %%).\n",
+      100.0 * double(r["next_error_mae"]["improvement_over_no_change"]),
+      double(r["progress_spearman"]["mean"]), double(r["progress_spearman"]["median"]),
+      double(r["progress_spearman"]["min"]), int(r["progress_spearman"]["trajectories"]),
+      100.0 * double(r["progress_sign_accuracy"]["model"]), (long long)r["progress_sign_accuracy"]["samples"],
+      100.0 * double(r["progress_sign_accuracy"]["majority_class"]));
   s << buf;
   return s.str();
 }

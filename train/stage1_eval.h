@@ -13,8 +13,8 @@
 namespace wm::train {
 
 // `reference` supplies the "predict the mean" baseline (the training split's mean label).
-nlohmann::json evaluate_stage1(const nn::WorldModel& model, const TrajectorySet& split, const TrajectorySet& reference,
-                               const Stage1LossConfig& loss, int64_t batch);
+nlohmann::json evaluate_stage1(const nn::WorldModel& model, const TrajectorySet& split,
+                               const TrajectorySet& reference, const Stage1LossConfig& loss, int64_t batch);
 std::string stage1_report_markdown(const nlohmann::json& report);
 
 }  // namespace wm::train

@@ -33,9 +33,9 @@ Stage1Outputs stage1_forward(const nn::WorldModel& model, const WindowBatch& b, 
     throw std::invalid_argument("stage1_forward: the batch has windows of " + std::to_string(L) +
                                 " tokens, the model's history needs " + std::to_string(model.cfg.tokens()));
   Stage1Outputs o;
-  const Tensor v_all = model.adapter->forward(b.images);                  // (U, D)
+  const Tensor v_all = model.adapter->forward(b.images);                         // (U, D)
   const Tensor v = index_select(v_all, 0, b.token_rows).reshape({B, L + 1, D});  // frames t−h … t+1
-  const Tensor v_g = index_select(v_all, 0, b.goal_rows);                // (B, D)
+  const Tensor v_g = index_select(v_all, 0, b.goal_rows);                        // (B, D)
   o.z_t = model.encoder->forward(v.narrow(1, 0, L), b.q.narrow(1, 0, L), b.a_prev.narrow(1, 0, L),
                                  b.dt.narrow(1, 0, L));
   if (fixed_target.defined()) {

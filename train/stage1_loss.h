@@ -16,16 +16,16 @@ namespace wm::train {
 
 struct Stage1LossConfig {
   double lambda_e = 1.0, lambda_f = 0.5;
-  double beta = 1.0;  // smooth-L1 transition point, for both L_z and L_e
+  double beta = 1.0;   // smooth-L1 transition point, for both L_z and L_e
   bool latent = true;  // L_z on (false: only error terms, a diagnostic variant)
 };
 Stage1LossConfig read_stage1_loss_config(ConfigReader& r);
 
 struct Stage1Outputs {
-  Tensor loss;                      // 0-d, the objective (graph attached when grad is on)
-  Tensor l_z_smooth_l1, l_z_cosine;  // 0-d: SmoothL1 term and mean(1 − cos)
-  Tensor l_e_current, l_e_next;     // 0-d masked means (zero when no sample of the batch is valid)
-  Tensor e_hat_t, e_hat_tp1;        // (B, 4) σ units
+  Tensor loss;                        // 0-d, the objective (graph attached when grad is on)
+  Tensor l_z_smooth_l1, l_z_cosine;   // 0-d: SmoothL1 term and mean(1 − cos)
+  Tensor l_e_current, l_e_next;       // 0-d masked means (zero when no sample of the batch is valid)
+  Tensor e_hat_t, e_hat_tp1;          // (B, 4) σ units
   Tensor z_t, z_pred, z_target, z_g;  // (B, D)
 };
 
@@ -35,7 +35,7 @@ Tensor smooth_l1_elementwise(const Tensor& pred, const Tensor& target, double be
 // `fixed_target`, when defined, replaces the computed next-latent target. The target is a stop-gradient,
 // so finite differences, which move it along with the weights, only agree with the analytic gradient
 // when it is held fixed: the gradient check uses this.
-Stage1Outputs stage1_forward(const nn::WorldModel& model, const WindowBatch& batch, const Stage1LossConfig& cfg,
-                             const Tensor& fixed_target = Tensor());
+Stage1Outputs stage1_forward(const nn::WorldModel& model, const WindowBatch& batch,
+                             const Stage1LossConfig& cfg, const Tensor& fixed_target = Tensor());
 
 }  // namespace wm::train

@@ -1,7 +1,7 @@
 #include "train/trainer.h"
 
-#include <csignal>
 #include <cmath>
+#include <csignal>
 #include <cstdio>
 #include <cstdlib>
 #include <filesystem>
@@ -109,10 +109,16 @@ struct Position {
   int64_t sum_count = 0;
 
   nlohmann::json json() const {
-    return {{"epoch", epoch}, {"batch", batch}, {"step", step},
+    return {{"epoch", epoch},
+            {"batch", batch},
+            {"step", step},
             {"best_objective", std::isfinite(best) ? nlohmann::json(best) : nlohmann::json(nullptr)},
-            {"best_epoch", best_epoch}, {"epochs_since_best", since_best}, {"done", done},
-            {"stop_reason", stop_reason}, {"epoch_sums", sums}, {"epoch_sum_count", sum_count}};
+            {"best_epoch", best_epoch},
+            {"epochs_since_best", since_best},
+            {"done", done},
+            {"stop_reason", stop_reason},
+            {"epoch_sums", sums},
+            {"epoch_sum_count", sum_count}};
   }
   static Position from(const nlohmann::json& j, const std::string& where) {
     Position p;
@@ -146,18 +152,22 @@ TrainResult run_training(TrainingTask& task, const TrainerOptions& o) {
   const std::string metrics_path = (fs::path(o.run_dir) / "metrics.jsonl").string();
   nn::Module& model = task.trained_module();
   const std::vector<ParamRef> params = model.param_refs();
-  AdamW opt(params, AdamWOptions{o.optim.lr, o.optim.beta1, o.optim.beta2, o.optim.eps, o.optim.weight_decay});
+  AdamW opt(params,
+            AdamWOptions{o.optim.lr, o.optim.beta1, o.optim.beta2, o.optim.eps, o.optim.weight_decay});
 
   Position pos;
   if (fs::exists(ckpt_path)) {
     if (!o.resume)
-      throw std::runtime_error(ckpt_path + " exists: pass --resume to continue that run, or choose another --out");
+      throw std::runtime_error(ckpt_path +
+                               " exists: pass --resume to continue that run, or choose another --out");
     const SafetensorsFile f = load_safetensors(ckpt_path);
     const CheckpointMeta meta = read_checkpoint_meta(f.metadata, ckpt_path);
     if (meta.stage != o.stage)
-      throw std::runtime_error(ckpt_path + ": a " + meta.stage + " checkpoint, this is a " + o.stage + " run");
+      throw std::runtime_error(ckpt_path + ": a " + meta.stage + " checkpoint, this is a " + o.stage +
+                               " run");
     if (meta.config != o.config)
-      throw std::runtime_error(ckpt_path + ": the run was started with a different config; resume it with the "
+      throw std::runtime_error(ckpt_path +
+                               ": the run was started with a different config; resume it with the "
                                "config it stored, or start a new run in another --out");
     check_fingerprint(meta.fingerprint, o.fingerprint, ckpt_path);
     load_into(f, prefixed(model.state_dict(), "model."), false, ckpt_path);
@@ -220,8 +230,8 @@ TrainResult run_training(TrainingTask& task, const TrainerOptions& o) {
       opt.set_lr(lr);
       opt.step();
       ++pos.step, ++pos.batch;  // a checkpoint from here on resumes after this batch
-      nlohmann::json line = {{"kind", "step"}, {"epoch", pos.epoch}, {"step", pos.step}, {"lr", lr},
-                             {"loss", loss_value}, {"grad_norm", grad_norm}};
+      nlohmann::json line = {{"kind", "step"}, {"epoch", pos.epoch}, {"step", pos.step},
+                             {"lr", lr},       {"loss", loss_value}, {"grad_norm", grad_norm}};
       pos.sums["loss"] += loss_value;
       for (const auto& [name, value] : terms) {
         line[name] = value;
@@ -253,14 +263,18 @@ TrainResult run_training(TrainingTask& task, const TrainerOptions& o) {
     } else {
       ++pos.since_best;
     }
-    nlohmann::json line = {{"kind", "epoch"}, {"epoch", pos.epoch}, {"step", pos.step},
-                           {"val_objective", objective}, {"improved", improved}};
-    for (const auto& [name, sum] : pos.sums) line["train_" + name] = sum / double(std::max<int64_t>(1, pos.sum_count));
+    nlohmann::json line = {{"kind", "epoch"},
+                           {"epoch", pos.epoch},
+                           {"step", pos.step},
+                           {"val_objective", objective},
+                           {"improved", improved}};
+    for (const auto& [name, sum] : pos.sums)
+      line["train_" + name] = sum / double(std::max<int64_t>(1, pos.sum_count));
     for (const auto& [name, value] : val) line["val_" + name] = value;
     log(line);
-    std::snprintf(note, sizeof note, "epoch %lld  train %.4f  val %.4f  best %.4f @%lld", (long long)pos.epoch + 1,
-                  pos.sums["loss"] / double(std::max<int64_t>(1, pos.sum_count)), objective, pos.best,
-                  (long long)pos.best_epoch + 1);
+    std::snprintf(note, sizeof note, "epoch %lld  train %.4f  val %.4f  best %.4f @%lld",
+                  (long long)pos.epoch + 1, pos.sums["loss"] / double(std::max<int64_t>(1, pos.sum_count)),
+                  objective, pos.best, (long long)pos.best_epoch + 1);
     pos.sums.clear(), pos.sum_count = 0, pos.batch = 0;
     ++pos.epoch;
     if (pos.epoch == o.loop.max_epochs) {

@@ -7,8 +7,8 @@
 // Files in the run directory:
 //   checkpoint.safetensors  "model.<name>" weights, "optim.<name>" AdamW state; metadata: format, the stage
 //                           config, the dataset fingerprint and the loop position (JSON)
-//   best.safetensors        the weights with the best validation objective so far (plain names), same metadata
-//   metrics.jsonl           {"kind":"step",…} per optimizer step, {"kind":"epoch",…} per epoch
+//   best.safetensors        the weights with the best validation objective so far (plain names), same
+//   metadata metrics.jsonl           {"kind":"step",…} per optimizer step, {"kind":"epoch",…} per epoch
 //
 // Exact resume: the data order is a function of (seed, epoch), the schedule of the step index, and the
 // checkpoint holds weights, optimizer state, early-stopping state and the running epoch sums, so a run
@@ -73,7 +73,8 @@ struct CheckpointMeta {
   nlohmann::json config, fingerprint, position;
 };
 // Reads and checks the metadata of a checkpoint or best-weights file (format, version); errors name the file.
-CheckpointMeta read_checkpoint_meta(const std::map<std::string, std::string>& metadata, const std::string& path);
+CheckpointMeta read_checkpoint_meta(const std::map<std::string, std::string>& metadata,
+                                    const std::string& path);
 std::map<std::string, std::string> checkpoint_metadata(const std::string& stage, const nlohmann::json& config,
                                                        const nlohmann::json& fingerprint,
                                                        const nlohmann::json& position);

@@ -55,7 +55,8 @@ ModelData ModelData::from_features(const data::FeatureTrajectory& f, int64_t ind
                                    const std::array<double, 4>& sigma) {
   const int64_t T = f.frames;
   const std::string where = "trajectory " + std::to_string(index);
-  if (T < 2) throw std::runtime_error(where + ": " + std::to_string(T) + " frames; a window needs at least 2");
+  if (T < 2)
+    throw std::runtime_error(where + ": " + std::to_string(T) + " frames; a window needs at least 2");
   if (int64_t(f.q.size()) != T || int64_t(f.dq.size()) != T || int64_t(f.dt.size()) != T ||
       int64_t(f.e.size()) != T || int64_t(f.valid.size()) != T || f.inputs.empty() ||
       f.inputs.size() % size_t(T) != 0 || f.goal_input.size() * size_t(T) != f.inputs.size())
@@ -82,8 +83,8 @@ ModelData ModelData::from_features(const data::FeatureTrajectory& f, int64_t ind
   return d;
 }
 
-TrajectorySet TrajectorySet::load(const data::FeatureDatasetReader& reader, const std::vector<int64_t>& indices,
-                                  ActionSource action) {
+TrajectorySet TrajectorySet::load(const data::FeatureDatasetReader& reader,
+                                  const std::vector<int64_t>& indices, ActionSource action) {
   const data::FeatureInfo& info = reader.info();
   if (!info.has_sigma)
     throw std::runtime_error("the feature file has no σ: labeling did not finish (run wmvs label --resume)");
@@ -93,8 +94,8 @@ TrajectorySet TrajectorySet::load(const data::FeatureDatasetReader& reader, cons
   set.size = 32;
   for (int64_t i : indices) {
     if (i < 0 || i >= reader.size())
-      throw std::runtime_error("trajectory " + std::to_string(i) + " is listed in the split but the file has " +
-                               std::to_string(reader.size()));
+      throw std::runtime_error("trajectory " + std::to_string(i) +
+                               " is listed in the split but the file has " + std::to_string(reader.size()));
     set.trajectories.push_back(ModelData::from_features(reader.read(i), i, action, set.sigma));
     const ModelData& d = set.trajectories.back();
     if (int64_t(d.goal_input.size()) != set.channels * set.size * set.size)
@@ -153,8 +154,8 @@ WindowBatch make_batch(const TrajectorySet& set, const std::vector<WindowRef>& w
   }
   for (size_t g = 0; g < goal_list.size(); ++g) {
     const ModelData& d = set.trajectories[goal_list[g].first];
-    const uint16_t* src =
-        goal_list[g].second < 0 ? d.goal_input.data() : d.inputs.data() + int64_t(goal_list[g].second) * plane;
+    const uint16_t* src = goal_list[g].second < 0 ? d.goal_input.data()
+                                                  : d.inputs.data() + int64_t(goal_list[g].second) * plane;
     widen_half(src, img + int64_t(frame_list.size() + g) * plane, plane);
   }
   b.token_rows = Index(std::move(token_rows));
@@ -191,7 +192,8 @@ WindowBatch make_batch(const TrajectorySet& set, const std::vector<WindowRef>& w
     bool goal_valid = true;
     float e_goal[4] = {0, 0, 0, 0};
     if (w.goal >= 0) {
-      if (w.goal >= d.frames) throw std::invalid_argument("make_batch: hindsight goal frame outside the trajectory");
+      if (w.goal >= d.frames)
+        throw std::invalid_argument("make_batch: hindsight goal frame outside the trajectory");
       goal_valid = d.valid[w.goal] != 0;
       for (int c = 0; c < 4; ++c) e_goal[c] = d.e[w.goal * 4 + c];
     }
@@ -206,7 +208,8 @@ WindowBatch make_batch(const TrajectorySet& set, const std::vector<WindowRef>& w
 }
 
 std::vector<std::vector<WindowRef>> epoch_batches(const TrajectorySet& set, int64_t batch, int64_t run,
-                                                  uint64_t seed, int64_t epoch, double hindsight_probability) {
+                                                  uint64_t seed, int64_t epoch,
+                                                  double hindsight_probability) {
   Rng rng(mix(seed, uint64_t(epoch)));
   std::vector<std::vector<WindowRef>> runs;
   for (size_t i = 0; i < set.trajectories.size(); ++i) {

@@ -21,8 +21,8 @@ namespace wm::train {
 
 // One trajectory as the models see it.
 struct ModelData {
-  int64_t index = 0;   // trajectory index in the feature file
-  int64_t frames = 0;  // T
+  int64_t index = 0;                 // trajectory index in the feature file
+  int64_t frames = 0;                // T
   std::vector<uint16_t> goal_input;  // (C,S,S) float16 bits
   std::vector<uint16_t> inputs;      // (T,C,S,S) float16 bits
   std::vector<float> q;              // (T,7) rad
@@ -40,7 +40,8 @@ struct WindowRef {
   int32_t t = 0;     // current step, 0 <= t <= T−2
   // The goal: −1 = the trajectory's goal image I_g. A frame index j ≥ 0 is a hindsight goal: frame j of the
   // same trajectory stands in for the goal image, and since the servo coordinate is a difference of the
-  // target's image pose with the goal's, the labels become e_t − e_j (rotation re-wrapped), valid where both are.
+  // target's image pose with the goal's, the labels become e_t − e_j (rotation re-wrapped), valid where both
+  // are.
   int32_t goal = -1;
 };
 
@@ -61,13 +62,13 @@ class TrajectorySet {
 // token (b, j) reads row token_rows[b·(L+1) + j] of `images`, the goal of sample b row goal_rows[b].
 struct WindowBatch {
   int64_t B = 0, L = 0;
-  Tensor images;         // (U, C, S, S) the distinct frames, then the distinct goal images
-  Index token_rows;      // (B·(L+1),) frames t−h … t+1 of each sample
-  Index goal_rows;       // (B,)
-  Tensor q, a_prev, dt;  // (B, L+1, 7), (B, L+1, 7), (B, L+1, 1) for frames t−h … t+1
-  Tensor q_t, a_t, dt_t; // (B, 7), (B, 7), (B, 1): the step t → t+1
-  Tensor e_t, e_tp1;     // (B, 4) σ units
-  Tensor m_t, m_tp1;     // (B, 1) validity
+  Tensor images;          // (U, C, S, S) the distinct frames, then the distinct goal images
+  Index token_rows;       // (B·(L+1),) frames t−h … t+1 of each sample
+  Index goal_rows;        // (B,)
+  Tensor q, a_prev, dt;   // (B, L+1, 7), (B, L+1, 7), (B, L+1, 1) for frames t−h … t+1
+  Tensor q_t, a_t, dt_t;  // (B, 7), (B, 7), (B, 1): the step t → t+1
+  Tensor e_t, e_tp1;      // (B, 4) σ units
+  Tensor m_t, m_tp1;      // (B, 1) validity
   std::vector<WindowRef> windows;
 };
 
@@ -79,7 +80,8 @@ WindowBatch make_batch(const TrajectorySet& set, const std::vector<WindowRef>& w
 // With hindsight_probability > 0, each run's goal is, with that probability, a random valid frame of
 // its trajectory instead of I_g (training only; evaluation always uses I_g).
 std::vector<std::vector<WindowRef>> epoch_batches(const TrajectorySet& set, int64_t batch, int64_t run,
-                                                  uint64_t seed, int64_t epoch, double hindsight_probability = 0);
+                                                  uint64_t seed, int64_t epoch,
+                                                  double hindsight_probability = 0);
 // Every window once, in order, cut into batches (validation and evaluation).
 std::vector<std::vector<WindowRef>> ordered_batches(const TrajectorySet& set, int64_t batch);
 

@@ -74,7 +74,8 @@ OrientedGradientBackbone::OrientedGradientBackbone(OrientedGradientOptions optio
                   [](int k) { return k < 1 || k > 8; }))
     throw std::invalid_argument(
         "oriented_gradients: cell and orientation_sigma must be > 0, "
-        "orientation_channels in [8, 32], clip in (0, 1], orientation_weight in [0, 1), orientation_harmonics from 1..8, not empty");
+        "orientation_channels in [8, 32], clip in (0, 1], orientation_weight in [0, 1), "
+        "orientation_harmonics from 1..8, not empty");
 }
 
 std::string OrientedGradientBackbone::identity() const {
@@ -85,7 +86,8 @@ std::string OrientedGradientBackbone::identity() const {
     s << ",orientation_weight=" << opt_.orientation_weight;
     if (opt_.orientation_harmonics != std::vector<int>{1}) {
       s << ",harmonics=";
-      for (size_t i = 0; i < opt_.orientation_harmonics.size(); ++i) s << (i ? "/" : "") << opt_.orientation_harmonics[i];
+      for (size_t i = 0; i < opt_.orientation_harmonics.size(); ++i)
+        s << (i ? "/" : "") << opt_.orientation_harmonics[i];
     }
   }
   s << ")";

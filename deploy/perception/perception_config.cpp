@@ -17,7 +17,8 @@ BackboneConfig parse_backbone_config(ConfigReader& r) {
     if (r.has("orientation_harmonics")) {
       c.orientation_harmonics.clear();
       for (double k : r.numbers("orientation_harmonics")) {
-        if (k < 1 || k > 8 || k != std::floor(k)) r.fail("orientation_harmonics", "harmonics are integers in 1..8");
+        if (k < 1 || k > 8 || k != std::floor(k))
+          r.fail("orientation_harmonics", "harmonics are integers in 1..8");
         c.orientation_harmonics.push_back(int(k));
       }
       if (c.orientation_harmonics.empty()) r.fail("orientation_harmonics", "needs at least one harmonic");

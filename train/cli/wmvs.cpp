@@ -296,7 +296,8 @@ int cmd_train(int argc, char** argv) {
   run.stop = &g_stop;
   std::signal(SIGINT, on_signal);
   std::signal(SIGTERM, on_signal);
-  if (config_stage(config) != 1) throw std::invalid_argument(config + ": only Stage 1 training exists so far");
+  if (config_stage(config) != 1)
+    throw std::invalid_argument(config + ": only Stage 1 training exists so far");
   const wm::train::Stage1Config cfg = wm::train::load_stage1_config(config);
   const wm::train::TrainResult r = wm::train::train_stage1(cfg, run);
   const std::string dir = wm::train::run_dir(cfg.out, run, config);
@@ -304,9 +305,11 @@ int cmd_train(int argc, char** argv) {
     std::fprintf(stderr, "interrupted at step %lld: continue with --resume\n", (long long)r.steps);
     return 130;
   }
-  std::printf("%s: %s after %lld epochs (%lld steps); best validation objective %.6g at epoch %lld; weights in %s/best.safetensors\n",
-              config.c_str(), r.already_done ? "already finished" : ("stopped: " + r.stop_reason).c_str(),
-              (long long)r.epochs, (long long)r.steps, r.best_objective, (long long)r.best_epoch + 1, dir.c_str());
+  std::printf(
+      "%s: %s after %lld epochs (%lld steps); best validation objective %.6g at epoch %lld; weights in "
+      "%s/best.safetensors\n",
+      config.c_str(), r.already_done ? "already finished" : ("stopped: " + r.stop_reason).c_str(),
+      (long long)r.epochs, (long long)r.steps, r.best_objective, (long long)r.best_epoch + 1, dir.c_str());
   return 0;
 }
 
@@ -315,9 +318,12 @@ int cmd_eval(int argc, char** argv) {
   if (a.help) {
     std::printf(
         "usage: wmvs eval --config <stage config> --split test [--features F] [--out DIR]\n"
-        "Evaluates the best weights of the run the config names on a split (train, val or test; default test):\n"
-        "Stage 1: next-latent smooth-L1 and cosine, per-component MAE of the current and predicted next error\n"
-        "in σ units with the \"no change\" and \"mean\" baselines, per-trajectory Spearman ρ of d(ê) vs d(e),\n"
+        "Evaluates the best weights of the run the config names on a split (train, val or test; default "
+        "test):\n"
+        "Stage 1: next-latent smooth-L1 and cosine, per-component MAE of the current and predicted next "
+        "error\n"
+        "in σ units with the \"no change\" and \"mean\" baselines, per-trajectory Spearman ρ of d(ê) vs "
+        "d(e),\n"
         "and the sign accuracy of predicted progress. Writes eval_<split>.md/.json and curves.png into the\n"
         "run directory and prints the Markdown.\n");
     return 0;
@@ -327,7 +333,8 @@ int cmd_eval(int argc, char** argv) {
   run.features = a.opts.count("features") ? a.opts["features"] : "";
   run.out = a.opts.count("out") ? a.opts["out"] : "";
   const std::string split = a.opts.count("split") ? a.opts["split"] : "test";
-  if (config_stage(config) != 1) throw std::invalid_argument(config + ": only Stage 1 evaluation exists so far");
+  if (config_stage(config) != 1)
+    throw std::invalid_argument(config + ": only Stage 1 evaluation exists so far");
   const wm::train::Stage1Config cfg = wm::train::load_stage1_config(config);
   std::string md;
   wm::train::evaluate_stage1_run(cfg, run, split, &md);
