@@ -256,8 +256,8 @@ nlohmann::json evaluate_stage1_run(const Stage1Config& cfg, const StageRunOption
   load_stage1_weights(model, weights, cfg, dataset_fingerprint(info));
   model.eval();
   const TrajectorySet part = TrajectorySet::load(*reader, *indices, cfg.data.action);
-  const TrajectorySet train = TrajectorySet::load(*reader, info.split.train, cfg.data.action);
-  nlohmann::json report = evaluate_stage1(model, part, train, cfg.loss, cfg.loop.validation_batch);
+  nlohmann::json report = evaluate_stage1(model, part, mean_label(*reader, info.split.train), cfg.loss,
+                                          cfg.loop.validation_batch);
   report["split"] = split;
   report["weights"] = weights;
   report["features"] = features;

@@ -42,22 +42,28 @@ struct Mae {
 
 }  // namespace
 
-nlohmann::json evaluate_stage1(const nn::WorldModel& model, const TrajectorySet& split,
-                               const TrajectorySet& reference, const Stage1LossConfig& loss, int64_t batch) {
-  NoGradGuard no_grad;
-  // The "predict the mean" baseline: the mean valid label of the reference (training) split.
-  std::array<float, 4> mean{};
-  {
-    std::array<double, 4> s{};
-    int64_t n = 0;
-    for (const ModelData& d : reference.trajectories)
-      for (int64_t k = 0; k < d.frames; ++k)
-        if (d.valid[k]) {
-          for (int c = 0; c < 4; ++c) s[c] += d.e[k * 4 + c];
-          ++n;
-        }
-    for (int c = 0; c < 4; ++c) mean[c] = n ? float(s[c] / double(n)) : 0.f;
+std::array<float, 4> mean_label(const data::FeatureDatasetReader& reader,
+                                const std::vector<int64_t>& indices) {
+  const std::array<double, 4> sigma = reader.info().sigma;
+  std::array<double, 4> sum{};
+  int64_t n = 0;
+  for (int64_t i : indices) {
+    const data::FeatureTrajectory f = reader.read(i, /*with_inputs=*/false);
+    for (size_t k = 0; k < f.e.size() && k < f.valid.size(); ++k)
+      if (f.valid[k]) {
+        for (int c = 0; c < 4; ++c) sum[c] += f.e[k][c] / sigma[c];
+        ++n;
+      }
   }
+  std::array<float, 4> mean{};
+  for (int c = 0; c < 4; ++c) mean[c] = n ? float(sum[c] / double(n)) : 0.f;
+  return mean;
+}
+
+nlohmann::json evaluate_stage1(const nn::WorldModel& model, const TrajectorySet& split,
+                               const std::array<float, 4>& mean, const Stage1LossConfig& loss,
+                               int64_t batch) {
+  NoGradGuard no_grad;
   // Per-window predictions, in window order.
   const std::vector<WindowRef> windows = split.all_windows();
   std::vector<std::array<float, 4>> e_hat_t(windows.size()), e_hat_tp1(windows.size());

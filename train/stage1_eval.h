@@ -12,9 +12,14 @@
 
 namespace wm::train {
 
-// `reference` supplies the "predict the mean" baseline (the training split's mean label).
+// The "predict the mean" baseline's prediction: the mean valid label (σ units) of the listed trajectories,
+// read without their adapter inputs.
+std::array<float, 4> mean_label(const data::FeatureDatasetReader& reader,
+                                const std::vector<int64_t>& indices);
+
+// `mean` is the "predict the mean" baseline (the training split's mean_label).
 nlohmann::json evaluate_stage1(const nn::WorldModel& model, const TrajectorySet& split,
-                               const TrajectorySet& reference, const Stage1LossConfig& loss, int64_t batch);
+                               const std::array<float, 4>& mean, const Stage1LossConfig& loss, int64_t batch);
 std::string stage1_report_markdown(const nlohmann::json& report);
 
 }  // namespace wm::train

@@ -276,6 +276,14 @@ int config_stage(const std::string& path) {
   return int(root.integer_in("stage", 1, 2));
 }
 
+// --features and --out, shared by train and eval.
+wm::train::StageRunOptions stage_run_options(const Args& a) {
+  wm::train::StageRunOptions run;
+  if (auto it = a.opts.find("features"); it != a.opts.end()) run.features = it->second;
+  if (auto it = a.opts.find("out"); it != a.opts.end()) run.out = it->second;
+  return run;
+}
+
 int cmd_train(int argc, char** argv) {
   Args a = parse(argc, argv, 2, {"resume"}, {"config", "features", "out"});
   if (a.help) {
@@ -289,9 +297,7 @@ int cmd_train(int argc, char** argv) {
     return 0;
   }
   const std::string config = required(a, "config");
-  wm::train::StageRunOptions run;
-  run.features = a.opts.count("features") ? a.opts["features"] : "";
-  run.out = a.opts.count("out") ? a.opts["out"] : "";
+  wm::train::StageRunOptions run = stage_run_options(a);
   run.resume = a.opts.count("resume") > 0;
   run.stop = &g_stop;
   std::signal(SIGINT, on_signal);
@@ -329,9 +335,7 @@ int cmd_eval(int argc, char** argv) {
     return 0;
   }
   const std::string config = required(a, "config");
-  wm::train::StageRunOptions run;
-  run.features = a.opts.count("features") ? a.opts["features"] : "";
-  run.out = a.opts.count("out") ? a.opts["out"] : "";
+  const wm::train::StageRunOptions run = stage_run_options(a);
   const std::string split = a.opts.count("split") ? a.opts["split"] : "test";
   if (config_stage(config) != 1)
     throw std::invalid_argument(config + ": only Stage 1 evaluation exists so far");
