@@ -90,6 +90,8 @@ void write_info(H5::H5File& f, const FeatureInfo& info) {
   h5::write_attr(f, "segmenter", info.segmenter);
   h5::write_attr(f, "config_json", info.config_json);
   h5::write_attr(f, "planned", info.planned);
+  h5::write_attr(f, "frame_width", info.frame_width);
+  h5::write_attr(f, "frame_height", info.frame_height);
   H5::Group root = f.openGroup("/");
   h5::write_f64(root, "intrinsics", info.intrinsics.data(), {4});
   H5::Group split = f.createGroup("/split");
@@ -122,6 +124,10 @@ FeatureInfo read_info(const H5::H5File& f, const std::string& path) {
   info.segmenter = h5::read_attr_str(f, "segmenter");
   info.config_json = h5::read_attr_str(f, "config_json");
   info.planned = h5::read_attr_i64(f, "planned");
+  if (f.attrExists("frame_width") && f.attrExists("frame_height")) {
+    info.frame_width = h5::read_attr_i64(f, "frame_width");
+    info.frame_height = h5::read_attr_i64(f, "frame_height");
+  }
   const std::vector<double> k = h5::read_f64(f.openDataSet("/intrinsics"));
   if (k.size() != 4) throw std::runtime_error(path + ": /intrinsics must hold fx fy cx cy");
   std::copy(k.begin(), k.end(), info.intrinsics.begin());

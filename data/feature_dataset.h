@@ -33,6 +33,9 @@ struct FeatureInfo {
   std::string raw_path, backbone, segmenter, config_json;
   int backbone_dim = 0;
   std::array<double, 4> intrinsics{};  // fx fy cx cy used for normalized image coordinates
+  // Size of the camera frames the descriptor grid covers (one grid cell = frame_width/32 px); 0 in files
+  // written before the attribute existed.
+  int64_t frame_width = 0, frame_height = 0;
   Split split;
   int64_t planned = 0;
   deploy::ChannelMap channel_map;

@@ -271,6 +271,10 @@ bool label_dataset(const LabelConfig& cfg, const std::string& raw_path, const st
     info.intrinsics = {K.fx, K.fy, K.cx, K.cy};
     info.split = raw->info().split;
     info.planned = raw->size();
+    if (raw->size() > 0) {
+      const cv::Mat goal = raw->read(0).goal_rgb;
+      info.frame_width = goal.cols, info.frame_height = goal.rows;
+    }
     info.channel_map = fit_training_channel_map(backbone, cfg, *raw, &info.channel_map_frames);
     writer = FeatureDatasetWriter::create(out_path, info);
   }

@@ -33,6 +33,8 @@ def main():
             fail("sigma")
         if f["intrinsics"].shape != (4,):
             fail("intrinsics")
+        if int(f.attrs["frame_width"]) <= 0 or int(f.attrs["frame_height"]) <= 0:
+            fail("frame size attributes")
         for part in ("train", "val", "test"):
             f["split/" + part][()]
         trajs = f["trajectories"]

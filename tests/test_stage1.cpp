@@ -201,6 +201,65 @@ TEST(Stage1Windows, HindsightGoalsRelabelRelativeToTheGoalFrame) {
   EXPECT_LT(hindsight, n);
 }
 
+TEST(Stage1Windows, ShiftAugmentationTranslatesTheMapsAndMovesOnlyTheTranslationLabels) {
+  const TrajectorySet& set = train_set();
+  // The labeler records the frame size: a cell is 1/32 of the frame, in σ units of Δx, Δy.
+  ASSERT_GT(set.cell_label[0], 0);
+  ASSERT_GT(set.cell_label[1], 0);
+  WindowRef plain{0, 3, -1}, shifted = plain;
+  shifted.shift_x = 2, shifted.shift_y = -1, shifted.goal_shift_x = -1, shifted.goal_shift_y = 3;
+  const WindowBatch a = make_batch(set, {plain}, 10), b = make_batch(set, {shifted}, 10);
+  ASSERT_EQ(a.m_t.data<float>()[0], 1.f);
+  const float* ea = a.e_t.data<float>();
+  const float* eb = b.e_t.data<float>();
+  EXPECT_NEAR(eb[0], ea[0] + 3 * set.cell_label[0], 1e-5);  // (2 − (−1)) cells
+  EXPECT_NEAR(eb[1], ea[1] - 4 * set.cell_label[1], 1e-5);  // (−1 − 3) cells
+  EXPECT_EQ(eb[2], ea[2]);
+  EXPECT_EQ(eb[3], ea[3]);
+  EXPECT_NEAR(b.e_tp1.data<float>()[0], a.e_tp1.data<float>()[0] + 3 * set.cell_label[0], 1e-5);
+  // Frame content: dst[c, y, x] = src[c, y − sy, x − sx], zeros where nothing enters.
+  const int64_t C = set.channels, plane = C * 1024;
+  const float* fa = a.images.data<float>() + a.token_rows.values[10] * plane;  // frame t of the window
+  const float* fb = b.images.data<float>() + b.token_rows.values[10] * plane;
+  for (int64_t c : {int64_t(0), C - 1})
+    for (int y = 0; y < 32; ++y)
+      for (int x = 0; x < 32; ++x) {
+        const int ys = y + 1, xs = x - 2;
+        const float want = ys < 32 && xs >= 0 ? fa[c * 1024 + ys * 32 + xs] : 0.f;
+        ASSERT_EQ(fb[c * 1024 + y * 32 + x], want) << "c " << c << " y " << y << " x " << x;
+      }
+  const float* ga = a.images.data<float>() + a.goal_rows.values[0] * plane;
+  const float* gb = b.images.data<float>() + b.goal_rows.values[0] * plane;
+  EXPECT_EQ(gb[5 * 32 + 4], ga[2 * 32 + 5]);  // goal moved by (−1, +3)
+  EXPECT_EQ(gb[1 * 32 + 4], 0.f);
+  // A run shares one draw; draws stay within the bound and are a function of (seed, epoch).
+  const auto batches = epoch_batches(set, 16, 4, 9, 2, 0.0, 3);
+  int distinct = 0;
+  for (const auto& bw : batches)
+    for (const WindowRef& w : bw) {
+      for (int v : {w.shift_x, w.shift_y, w.goal_shift_x, w.goal_shift_y}) {
+        EXPECT_GE(v, -3);
+        EXPECT_LE(v, 3);
+      }
+      distinct += w.shift_x != 0 || w.goal_shift_y != 0;
+    }
+  EXPECT_GT(distinct, 0);
+  const auto again = epoch_batches(set, 16, 4, 9, 2, 0.0, 3);
+  ASSERT_EQ(again.size(), batches.size());
+  for (size_t i = 0; i < batches.size(); ++i)
+    for (size_t k = 0; k < batches[i].size(); ++k) {
+      EXPECT_EQ(again[i][k].shift_x, batches[i][k].shift_x);
+      EXPECT_EQ(again[i][k].goal_shift_y, batches[i][k].goal_shift_y);
+    }
+  // Off unless asked for.
+  for (const auto& bw : epoch_batches(set, 16, 4, 9, 2, 0.5))
+    for (const WindowRef& w : bw) EXPECT_EQ(w.shift_x | w.shift_y | w.goal_shift_x | w.goal_shift_y, 0);
+  // A feature file without a frame size cannot be shifted.
+  TrajectorySet old = set;
+  old.cell_label = {0, 0};
+  EXPECT_THROW(epoch_batches(old, 16, 4, 9, 2, 0.0, 3), std::runtime_error);
+}
+
 TEST(Stage1Loss, ElementwiseSmoothL1MatchesTheReducedLossAndItsGradient) {
   Rng rng(3);
   Tensor p = Tensor::randn({5, 4}, rng, DType::F64, 2.0);

@@ -80,6 +80,7 @@ LoopConfig read_loop_config(ConfigReader& r) {
   l.batch = r.integer_in("batch", 1, 1 << 16, l.batch);
   l.windows_per_run = r.integer_in("windows_per_run", 1, l.batch, std::min(l.windows_per_run, l.batch));
   l.hindsight_goals = r.number_in("hindsight_goals", 0.0, 1.0, l.hindsight_goals);
+  l.shift_cells = int(r.integer_in("shift_cells", 0, 16, l.shift_cells));
   l.max_epochs = r.integer_in("max_epochs", 1, int64_t(1) << 30, l.max_epochs);
   l.patience = r.integer_in("patience", 1, int64_t(1) << 30, l.patience);
   l.checkpoint_every_steps =

@@ -44,6 +44,10 @@ struct LoopConfig {
   // Share of training runs whose goal is a hindsight goal (a random frame of the same trajectory, labels
   // relative to it; see WindowRef). 0 = always the recorded goal image, as the paper trains.
   double hindsight_goals = 0;
+  // Shift augmentation: each training run translates its frames and, independently, its goal image by up
+  // to this many grid cells in x and y, with Δx, Δy relabeled exactly (see WindowRef). It makes the image,
+  // not the joint state, the cue for where the target is. 0 = off, as the paper trains.
+  int shift_cells = 0;
   int64_t max_epochs = 5000, patience = 200;  // patience: epochs without a better validation objective
   int64_t checkpoint_every_steps = 500;       // besides every epoch end
   int64_t max_steps = 0;                      // stop after this many optimizer steps (0 = no limit)

@@ -119,7 +119,7 @@ class Stage1Task : public TrainingTask {
              const Stage1Config& cfg)
       : model_(model), train_(train), val_(val), cfg_(cfg) {
     batches_ = epoch_batches(train_, cfg_.loop.batch, cfg_.loop.windows_per_run, cfg_.loop.seed, 0,
-                             cfg_.loop.hindsight_goals);
+                             cfg_.loop.hindsight_goals, cfg_.loop.shift_cells);
   }
   nn::Module& trained_module() override { return model_; }
   int64_t batches_per_epoch() const override { return int64_t(batches_.size()); }
@@ -127,7 +127,7 @@ class Stage1Task : public TrainingTask {
   Tensor loss(int64_t epoch, int64_t i, Scalars& terms) override {
     if (epoch != epoch_) {
       batches_ = epoch_batches(train_, cfg_.loop.batch, cfg_.loop.windows_per_run, cfg_.loop.seed, epoch,
-                               cfg_.loop.hindsight_goals);
+                               cfg_.loop.hindsight_goals, cfg_.loop.shift_cells);
       epoch_ = epoch;
     }
     const WindowBatch b = make_batch(train_, batches_.at(size_t(i)), model_.cfg.history);

@@ -29,6 +29,26 @@ void widen_half(const uint16_t* src, float* dst, int64_t n) {
   for (; i < n; ++i) dst[i] = half_to_float(src[i]);
 }
 
+// One (C,S,S) float16 plane set → float32, its content translated by (sx, sy) cells:
+// dst[c, y, x] = src[c, y − sy, x − sx], zero where that falls outside.
+void widen_shifted(const uint16_t* src, float* dst, int64_t C, int64_t S, int sx, int sy) {
+  if (sx == 0 && sy == 0) return widen_half(src, dst, C * S * S);
+  const int64_t x0 = std::max<int64_t>(0, sx),
+                x1 = std::min<int64_t>(S, S + sx);  // dst columns with a source
+  for (int64_t c = 0; c < C; ++c)
+    for (int64_t y = 0; y < S; ++y) {
+      float* row = dst + (c * S + y) * S;
+      const int64_t ys = y - sy;
+      if (ys < 0 || ys >= S || x1 <= x0) {
+        std::fill(row, row + S, 0.f);
+        continue;
+      }
+      std::fill(row, row + x0, 0.f);
+      widen_half(src + (c * S + ys) * S + (x0 - sx), row + x0, x1 - x0);
+      std::fill(row + x1, row + S, 0.f);
+    }
+}
+
 uint64_t mix(uint64_t a, uint64_t b) {
   uint64_t z = a * 0x9e3779b97f4a7c15ULL + b + 0x632be59bd9b4e019ULL;
   z = (z ^ (z >> 30)) * 0xbf58476d1ce4e5b9ULL;
@@ -92,6 +112,9 @@ TrajectorySet TrajectorySet::load(const data::FeatureDatasetReader& reader,
   set.sigma = info.sigma;
   set.channels = int64_t(info.channel_map.components.size() / std::max(info.channel_map.dim, 1)) + 1;
   set.size = 32;
+  if (info.frame_width > 0 && info.frame_height > 0)
+    set.cell_label = {double(info.frame_width) / double(set.size) / info.intrinsics[0] / info.sigma[0],
+                      double(info.frame_height) / double(set.size) / info.intrinsics[1] / info.sigma[1]};
   for (int64_t i : indices) {
     if (i < 0 || i >= reader.size())
       throw std::runtime_error("trajectory " + std::to_string(i) +
@@ -125,22 +148,27 @@ WindowBatch make_batch(const TrajectorySet& set, const std::vector<WindowRef>& w
   b.B = int64_t(windows.size()), b.L = history + 1;
   b.windows = windows;
   const int64_t B = b.B, L = b.L, C = set.channels, S = set.size, plane = C * S * S;
-  // Distinct frames in first-use order, then distinct goals: the row numbering is deterministic.
-  std::map<std::pair<int32_t, int32_t>, int64_t> frame_row;
-  std::map<std::pair<int32_t, int32_t>, int64_t> goal_row;
-  std::vector<std::pair<int32_t, int32_t>> frame_list, goal_list;
+  // Distinct (trajectory, frame, shift) in first-use order, then distinct goals: the row numbering is
+  // deterministic.
+  using Key = std::array<int32_t, 4>;  // trajectory, frame (goal: −1 or the hindsight frame), shift x, y
+  std::map<Key, int64_t> frame_row, goal_row;
+  std::vector<Key> frame_list, goal_list;
   std::vector<int64_t> token_rows(B * (L + 1)), goal_rows(B);
   for (int64_t s = 0; s < B; ++s) {
     const WindowRef w = windows[s];
     for (int64_t j = 0; j <= L; ++j) {
       const int32_t k = int32_t(std::max<int64_t>(0, w.t - history + j));
-      auto [it, inserted] = frame_row.try_emplace({w.traj, k}, int64_t(frame_list.size()));
-      if (inserted) frame_list.push_back({w.traj, k});
+      const Key key{w.traj, k, w.shift_x, w.shift_y};
+      auto [it, inserted] = frame_row.try_emplace(key, int64_t(frame_list.size()));
+      if (inserted) frame_list.push_back(key);
       token_rows[s * (L + 1) + j] = it->second;
     }
   }
   for (int64_t s = 0; s < B; ++s) {
-    const std::pair<int32_t, int32_t> key{windows[s].traj, windows[s].goal};
+    const WindowRef& w = windows[s];
+    if ((w.shift_x || w.shift_y || w.goal_shift_x || w.goal_shift_y) && set.cell_label[0] == 0)
+      throw std::invalid_argument("make_batch: shifted window but the feature file records no frame size");
+    const Key key{w.traj, w.goal, w.goal_shift_x, w.goal_shift_y};
     auto [it, inserted] = goal_row.try_emplace(key, int64_t(frame_list.size() + goal_list.size()));
     if (inserted) goal_list.push_back(key);
     goal_rows[s] = it->second;
@@ -149,14 +177,15 @@ WindowBatch make_batch(const TrajectorySet& set, const std::vector<WindowRef>& w
   b.images = Tensor::empty({U, C, S, S});
   float* img = b.images.data<float>();
   for (size_t r = 0; r < frame_list.size(); ++r) {
-    const ModelData& d = set.trajectories[frame_list[r].first];
-    widen_half(d.inputs.data() + int64_t(frame_list[r].second) * plane, img + int64_t(r) * plane, plane);
+    const Key& k = frame_list[r];
+    const ModelData& d = set.trajectories[k[0]];
+    widen_shifted(d.inputs.data() + int64_t(k[1]) * plane, img + int64_t(r) * plane, C, S, k[2], k[3]);
   }
   for (size_t g = 0; g < goal_list.size(); ++g) {
-    const ModelData& d = set.trajectories[goal_list[g].first];
-    const uint16_t* src = goal_list[g].second < 0 ? d.goal_input.data()
-                                                  : d.inputs.data() + int64_t(goal_list[g].second) * plane;
-    widen_half(src, img + int64_t(frame_list.size() + g) * plane, plane);
+    const Key& k = goal_list[g];
+    const ModelData& d = set.trajectories[k[0]];
+    const uint16_t* src = k[1] < 0 ? d.goal_input.data() : d.inputs.data() + int64_t(k[1]) * plane;
+    widen_shifted(src, img + int64_t(frame_list.size() + g) * plane, C, S, k[2], k[3]);
   }
   b.token_rows = Index(std::move(token_rows));
   b.goal_rows = Index(std::move(goal_rows));
@@ -197,20 +226,37 @@ WindowBatch make_batch(const TrajectorySet& set, const std::vector<WindowRef>& w
       goal_valid = d.valid[w.goal] != 0;
       for (int c = 0; c < 4; ++c) e_goal[c] = d.e[w.goal * 4 + c];
     }
+    const float moved[2] = {float((w.shift_x - w.goal_shift_x) * set.cell_label[0]),
+                            float((w.shift_y - w.goal_shift_y) * set.cell_label[1])};
+    const bool valid_t = d.valid[t] && goal_valid, valid_tp1 = d.valid[t + 1] && goal_valid;
     for (int c = 0; c < 4; ++c) {
-      b.e_t.data<float>()[s * 4 + c] = relative_label(d.e[t * 4 + c], e_goal[c], c, set.sigma);
-      b.e_tp1.data<float>()[s * 4 + c] = relative_label(d.e[(t + 1) * 4 + c], e_goal[c], c, set.sigma);
+      float& cur = b.e_t.data<float>()[s * 4 + c];
+      float& next = b.e_tp1.data<float>()[s * 4 + c];
+      cur = relative_label(d.e[t * 4 + c], e_goal[c], c, set.sigma);
+      next = relative_label(d.e[(t + 1) * 4 + c], e_goal[c], c, set.sigma);
+      if (c < 2) {
+        if (valid_t) cur += moved[c];
+        if (valid_tp1) next += moved[c];
+      }
     }
-    b.m_t.data<float>()[s] = d.valid[t] && goal_valid ? 1.f : 0.f;
-    b.m_tp1.data<float>()[s] = d.valid[t + 1] && goal_valid ? 1.f : 0.f;
+    b.m_t.data<float>()[s] = valid_t ? 1.f : 0.f;
+    b.m_tp1.data<float>()[s] = valid_tp1 ? 1.f : 0.f;
   }
   return b;
 }
 
 std::vector<std::vector<WindowRef>> epoch_batches(const TrajectorySet& set, int64_t batch, int64_t run,
-                                                  uint64_t seed, int64_t epoch,
-                                                  double hindsight_probability) {
+                                                  uint64_t seed, int64_t epoch, double hindsight_probability,
+                                                  int shift_cells) {
+  if (shift_cells < 0 || shift_cells > 16)
+    throw std::invalid_argument("epoch_batches: shift_cells must lie in 0..16, got " +
+                                std::to_string(shift_cells));
+  if (shift_cells > 0 && set.cell_label[0] == 0)
+    throw std::runtime_error(
+        "shift augmentation needs the frame size the feature file records (attributes frame_width, "
+        "frame_height); this file predates them: label it again");
   Rng rng(mix(seed, uint64_t(epoch)));
+  auto draw_shift = [&]() { return int8_t(int64_t(rng.below(uint64_t(2 * shift_cells + 1))) - shift_cells); };
   std::vector<std::vector<WindowRef>> runs;
   for (size_t i = 0; i < set.trajectories.size(); ++i) {
     const int64_t n = set.trajectories[i].frames - 1;  // windows t = 0 … T−2
@@ -223,9 +269,16 @@ std::vector<std::vector<WindowRef>> epoch_batches(const TrajectorySet& set, int6
       int32_t goal = -1;
       if (hindsight_probability > 0 && !valid_frames.empty() && rng.uniform() < hindsight_probability)
         goal = valid_frames[rng.below(valid_frames.size())];
+      WindowRef proto{int32_t(i), 0, goal};
+      if (shift_cells > 0) {
+        proto.shift_x = draw_shift(), proto.shift_y = draw_shift();
+        proto.goal_shift_x = draw_shift(), proto.goal_shift_y = draw_shift();
+      }
       std::vector<WindowRef> r;
-      for (int64_t t = std::max<int64_t>(0, start); t < std::min(n, start + run); ++t)
-        r.push_back({int32_t(i), int32_t(t), goal});
+      for (int64_t t = std::max<int64_t>(0, start); t < std::min(n, start + run); ++t) {
+        proto.t = int32_t(t);
+        r.push_back(proto);
+      }
       if (!r.empty()) runs.push_back(std::move(r));
     }
   }

@@ -43,6 +43,11 @@ struct WindowRef {
   // target's image pose with the goal's, the labels become e_t − e_j (rotation re-wrapped), valid where both
   // are.
   int32_t goal = -1;
+  // Shift augmentation (training only): the window's frames are translated by (shift_x, shift_y) whole grid
+  // cells and the goal image by (goal_shift_x, goal_shift_y), zero-filled where content enters. A grid
+  // translation of the content is a translation of the target in the image, so the labels' Δx, Δy move by
+  // exactly (shift − goal_shift) · cell / f; scale and rotation are unchanged.
+  int8_t shift_x = 0, shift_y = 0, goal_shift_x = 0, goal_shift_y = 0;
 };
 
 class TrajectorySet {
@@ -53,6 +58,9 @@ class TrajectorySet {
   std::vector<ModelData> trajectories;
   std::array<double, 4> sigma{};
   int64_t channels = 0, size = 0;  // adapter input C and S
+  // What a one-cell shift adds to Δx, Δy in σ units: (frame size / 32) / f / σ. Zero when the feature file
+  // does not record its frame size (then shift augmentation is refused).
+  std::array<double, 2> cell_label{};
   int64_t frame_count() const;
   // Every window t = 0 … T−2 of every trajectory, in trajectory then time order.
   std::vector<WindowRef> all_windows() const;
@@ -78,10 +86,11 @@ WindowBatch make_batch(const TrajectorySet& set, const std::vector<WindowRef>& w
 // (random phase per trajectory), the runs shuffled, then cut into batches of `batch`. A pure function of
 // (seed, epoch), so a resumed run replays the same order without storing it.
 // With hindsight_probability > 0, each run's goal is, with that probability, a random valid frame of
-// its trajectory instead of I_g (training only; evaluation always uses I_g).
+// its trajectory instead of I_g (training only; evaluation always uses I_g). With shift_cells > 0 each run
+// draws a frame shift and a goal shift, each component uniform in [−shift_cells, shift_cells].
 std::vector<std::vector<WindowRef>> epoch_batches(const TrajectorySet& set, int64_t batch, int64_t run,
                                                   uint64_t seed, int64_t epoch,
-                                                  double hindsight_probability = 0);
+                                                  double hindsight_probability = 0, int shift_cells = 0);
 // Every window once, in order, cut into batches (validation and evaluation).
 std::vector<std::vector<WindowRef>> ordered_batches(const TrajectorySet& set, int64_t batch);
 
