@@ -277,7 +277,8 @@ TEST(Stage1Loss, GradientMatchesFiniteDifferencesInFloat64) {
   for (Tensor* t :
        {&b.images, &b.q, &b.a_prev, &b.dt, &b.q_t, &b.a_t, &b.dt_t, &b.e_t, &b.e_tp1, &b.m_t, &b.m_tp1})
     *t = t->to(DType::F64);
-  const Stage1LossConfig cfg;
+  Stage1LossConfig cfg;
+  cfg.lambda_delta = 0.7;  // the optional change term too
   // Parameters from every part the loss reaches: adapter, encoder, dynamics, error head.
   std::vector<Tensor> wrt;
   for (const NamedTensor& p : model.named_parameters())
@@ -315,6 +316,22 @@ TEST(Stage1Loss, WeightsSwitchTermsAndMasksSilenceInvalidLabels) {
   EXPECT_NEAR(stage1_forward(model, b, no_next).loss.item(),
               o.l_z_smooth_l1.item() + o.l_z_cosine.item() + o.l_e_current.item(), 1e-6);
   EXPECT_NEAR(stage1_forward(model, b, none).loss.item(), o.l_z_smooth_l1.item() + o.l_z_cosine.item(), 1e-6);
+  // The change term: the predicted change against the labeled one, over samples with both labels valid.
+  Stage1LossConfig delta = full;
+  delta.lambda_delta = 2;
+  const Stage1Outputs od = stage1_forward(model, b, delta);
+  double want = 0, count = 0;
+  for (int64_t s = 0; s < b.B; ++s) {
+    if (b.m_t.data<float>()[s] * b.m_tp1.data<float>()[s] == 0) continue;
+    for (int c = 0; c < 4; ++c) {
+      const double d = (od.e_hat_tp1.data<float>()[s * 4 + c] - od.e_hat_t.data<float>()[s * 4 + c]) -
+                       (b.e_tp1.data<float>()[s * 4 + c] - b.e_t.data<float>()[s * 4 + c]);
+      want += std::abs(d) < 1 ? 0.5 * d * d : std::abs(d) - 0.5, ++count;
+    }
+  }
+  ASSERT_GT(count, 0);
+  EXPECT_NEAR(od.l_e_delta.item(), want / count, 1e-5);
+  EXPECT_NEAR(od.loss.item(), o.loss.item() + 2 * od.l_e_delta.item(), 1e-5);
   // A label whose mask is 0 does not count, whatever its value.
   WindowBatch poisoned = b;
   poisoned.e_t = b.e_t.clone(), poisoned.m_t = b.m_t.clone();

@@ -30,8 +30,8 @@ Stage1Config parse_stage1_config(ConfigReader& root, const nlohmann::json& raw) 
   c.model = read_world_model_config(model);
   ConfigReader loss = root.child("loss", true);
   c.loss = read_stage1_loss_config(loss);
-  if (!c.loss.latent && c.loss.lambda_e == 0 && c.loss.lambda_f == 0)
-    root.fail("loss", "every term is switched off (latent false, lambda_e = lambda_f = 0)");
+  if (!c.loss.latent && c.loss.lambda_e == 0 && c.loss.lambda_f == 0 && c.loss.lambda_delta == 0)
+    root.fail("loss", "every term is switched off (latent false, lambda_e = lambda_f = lambda_delta = 0)");
   ConfigReader optim = root.child("optim", true);
   c.optim = read_optim_config(optim);
   ConfigReader loop = root.child("train", true);
@@ -136,22 +136,24 @@ class Stage1Task : public TrainingTask {
              {"l_z_cosine", o.l_z_cosine.item()},
              {"l_e_current", o.l_e_current.item()},
              {"l_e_next", o.l_e_next.item()}};
+    if (o.l_e_delta.defined()) terms.push_back({"l_e_delta", o.l_e_delta.item()});
     return o.loss;
   }
 
   double validate(Scalars& out) override {
     NoGradGuard no_grad;
     double sl1 = 0, cos = 0, e_cur = 0, e_next = 0, n = 0, n_cur = 0, n_next = 0, mae_next = 0;
+    double e_delta = 0, n_both = 0;
     for (const auto& w : ordered_batches(val_, cfg_.loop.validation_batch)) {
       const WindowBatch b = make_batch(val_, w, model_.cfg.history);
       const Stage1Outputs o = stage1_forward(model_, b, cfg_.loss);
       const double B = double(b.B);
-      double cur_count = 0, next_count = 0, abs_next = 0;
+      double cur_count = 0, next_count = 0, both_count = 0, abs_next = 0;
       const float* m0 = b.m_t.data<float>();
       const float* m1 = b.m_tp1.data<float>();
       const Tensor e1 = o.e_hat_tp1.contiguous();
       for (int64_t s = 0; s < b.B; ++s) {
-        cur_count += 4 * m0[s], next_count += 4 * m1[s];
+        cur_count += 4 * m0[s], next_count += 4 * m1[s], both_count += 4 * m0[s] * m1[s];
         if (m1[s] > 0)
           for (int c = 0; c < 4; ++c)
             abs_next += std::abs(e1.data<float>()[s * 4 + c] - b.e_tp1.data<float>()[s * 4 + c]);
@@ -160,6 +162,7 @@ class Stage1Task : public TrainingTask {
       e_cur += o.l_e_current.item() * cur_count, n_cur += cur_count;
       e_next += o.l_e_next.item() * next_count, n_next += next_count;
       mae_next += abs_next;
+      if (o.l_e_delta.defined()) e_delta += o.l_e_delta.item() * both_count, n_both += both_count;
     }
     sl1 /= n, cos /= n;
     e_cur = n_cur > 0 ? e_cur / n_cur : 0, e_next = n_next > 0 ? e_next / n_next : 0;
@@ -169,7 +172,14 @@ class Stage1Task : public TrainingTask {
            {"l_e_current", e_cur},
            {"l_e_next", e_next},
            {"next_error_mae", mae_next}};
-    return (cfg_.loss.latent ? sl1 + cos : 0.0) + cfg_.loss.lambda_e * e_cur + cfg_.loss.lambda_f * e_next;
+    double objective =
+        (cfg_.loss.latent ? sl1 + cos : 0.0) + cfg_.loss.lambda_e * e_cur + cfg_.loss.lambda_f * e_next;
+    if (cfg_.loss.lambda_delta > 0) {
+      e_delta = n_both > 0 ? e_delta / n_both : 0;
+      out.push_back({"l_e_delta", e_delta});
+      objective += cfg_.loss.lambda_delta * e_delta;
+    }
+    return objective;
   }
 
  private:

@@ -12,6 +12,7 @@ Stage1LossConfig read_stage1_loss_config(ConfigReader& r) {
   Stage1LossConfig c;
   c.lambda_e = r.number_in("lambda_e", 0.0, 1e6, c.lambda_e);
   c.lambda_f = r.number_in("lambda_f", 0.0, 1e6, c.lambda_f);
+  c.lambda_delta = r.number_in("lambda_delta", 0.0, 1e6, c.lambda_delta);
   c.beta = r.number_in("smooth_l1_beta", 0.0, 1e6, c.beta);
   c.latent = r.boolean("latent", c.latent);
   r.finish();
@@ -54,6 +55,10 @@ Stage1Outputs stage1_forward(const nn::WorldModel& model, const WindowBatch& b, 
   o.l_z_cosine = mean(rsub(1.0, cosine_similarity(o.z_pred, o.z_target, -1)));
   o.l_e_current = masked_mean(smooth_l1_elementwise(o.e_hat_t, b.e_t, cfg.beta), b.m_t);
   o.l_e_next = masked_mean(smooth_l1_elementwise(o.e_hat_tp1, b.e_tp1, cfg.beta), b.m_tp1);
+  if (cfg.lambda_delta > 0)
+    o.l_e_delta =
+        masked_mean(smooth_l1_elementwise(sub(o.e_hat_tp1, o.e_hat_t), sub(b.e_tp1, b.e_t), cfg.beta),
+                    mul(b.m_t, b.m_tp1));
 
   Tensor loss;
   auto add_term = [&](const Tensor& term, double weight) {
@@ -67,6 +72,7 @@ Stage1Outputs stage1_forward(const nn::WorldModel& model, const WindowBatch& b, 
   }
   add_term(o.l_e_current, cfg.lambda_e);
   add_term(o.l_e_next, cfg.lambda_f);
+  if (cfg.lambda_delta > 0) add_term(o.l_e_delta, cfg.lambda_delta);
   if (!loss.defined()) throw std::invalid_argument("stage1_forward: every loss term is switched off");
   o.loss = loss;
   return o;
