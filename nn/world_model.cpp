@@ -46,6 +46,36 @@ WorldModelConfig WorldModelConfig::tiny() {
   return c;
 }
 
+// ---------------------------------------------------------------------------------------------- proprio
+
+ProprioNorm::ProprioNorm(int64_t q_dim, int64_t action_dim) {
+  q_mean = register_buffer("q_mean", Tensor::zeros({q_dim}));
+  q_scale = register_buffer("q_scale", Tensor::ones({q_dim}));
+  action_scale = register_buffer("action_scale", Tensor::ones({action_dim}));
+  dt_mean = register_buffer("dt_mean", Tensor::zeros({1}));
+  dt_scale = register_buffer("dt_scale", Tensor::ones({1}));
+}
+
+Tensor ProprioNorm::q(const Tensor& x) const { return mul(sub(x, q_mean), q_scale); }
+Tensor ProprioNorm::action(const Tensor& a) const { return mul(a, action_scale); }
+Tensor ProprioNorm::dt(const Tensor& x) const { return mul(sub(x, dt_mean), dt_scale); }
+
+void ProprioNorm::set(const std::vector<double>& qm, const std::vector<double>& qs,
+                      const std::vector<double>& ar, double dm, double ds) {
+  if (int64_t(qm.size()) != q_mean.numel() || int64_t(qs.size()) != q_mean.numel() ||
+      int64_t(ar.size()) != action_scale.numel())
+    throw std::invalid_argument("ProprioNorm::set: statistics of the wrong size");
+  auto inverse = [](double s) { return s > 1e-8 ? 1.0 / s : 1.0; };
+  auto fill = [](Tensor& t, const std::vector<double>& v) {
+    t.copy_(Tensor::from_vector(v, {int64_t(v.size())}, t.dtype()));
+  };
+  std::vector<double> qi(qs.size()), ai(ar.size());
+  for (size_t i = 0; i < qs.size(); ++i) qi[i] = inverse(qs[i]);
+  for (size_t i = 0; i < ar.size(); ++i) ai[i] = inverse(ar[i]);
+  fill(q_mean, qm), fill(q_scale, qi), fill(action_scale, ai);
+  fill(dt_mean, {dm}), fill(dt_scale, {inverse(ds)});
+}
+
 // ---------------------------------------------------------------------------------------------- adapter
 
 VisualAdapter::VisualAdapter(const WorldModelConfig& cfg_, Rng& rng) : cfg(cfg_) {
@@ -91,6 +121,7 @@ Tensor VisualAdapter::forward(const Tensor& x) const {
 // ---------------------------------------------------------------------------------------------- encoder
 
 TemporalEncoder::TemporalEncoder(const WorldModelConfig& cfg_, Rng& rng) : cfg(cfg_) {
+  proprio = register_module("proprio", std::make_shared<ProprioNorm>(cfg.q_dim, cfg.action_dim));
   tok = register_module("tok", std::make_shared<Linear>(cfg.token_in(), cfg.latent, rng));
   pos = register_module("pos", std::make_shared<PositionalEmbedding>(cfg.tokens(), cfg.latent, rng));
   layers =
@@ -120,7 +151,8 @@ Tensor TemporalEncoder::forward(const Tensor& v, const Tensor& q, const Tensor& 
   check("q", q, cfg.q_dim);
   check("a_prev", a_prev, cfg.action_dim);
   check("dt", dt, 1);
-  return encode_tokens(concat({v, q, a_prev, dt}, 2));  // (B,L,token_in)
+  return encode_tokens(
+      concat({v, proprio->q(q), proprio->action(a_prev), proprio->dt(dt)}, 2));  // (B,L,token_in)
 }
 
 Tensor TemporalEncoder::encode_goal(const Tensor& v_g) const {
@@ -128,14 +160,16 @@ Tensor TemporalEncoder::encode_goal(const Tensor& v_g) const {
     throw std::invalid_argument("TemporalEncoder::encode_goal: expected v_g (B," +
                                 std::to_string(cfg.latent) + "), got " + v_g.shape().str());
   const int64_t B = v_g.size(0);
-  Tensor proprio = Tensor::zeros({B, 1, cfg.q_dim + cfg.action_dim + 1}, v_g.dtype());
+  // Zeros after normalization: the goal token carries no proprioceptive information either way.
+  Tensor none = Tensor::zeros({B, 1, cfg.q_dim + cfg.action_dim + 1}, v_g.dtype());
   // One token: the causal mask of the stack is trivially satisfied.
-  return encode_tokens(concat({v_g.unsqueeze(1), proprio}, 2));  // (B,1,token_in)
+  return encode_tokens(concat({v_g.unsqueeze(1), none}, 2));  // (B,1,token_in)
 }
 
 // ---------------------------------------------------------------------------------------------- heads
 
 Dynamics::Dynamics(const WorldModelConfig& cfg_, Rng& rng) : cfg(cfg_) {
+  proprio = register_module("proprio", std::make_shared<ProprioNorm>(cfg.q_dim, cfg.action_dim));
   mlp = register_module("mlp", std::make_shared<MLP>(std::vector<int64_t>{cfg.token_in(), cfg.dynamics_hidden,
                                                                           cfg.dynamics_hidden, cfg.latent},
                                                      rng));
@@ -150,7 +184,7 @@ Tensor Dynamics::forward(const Tensor& z, const Tensor& q, const Tensor& dq_dt, 
   check_batch_rows("Dynamics", "dq_dt", dq_dt, B, cfg.action_dim);
   check_batch_rows("Dynamics", "dt", dt, B, 1);
   // Residual form: the MLP only has to learn the change of the latent over one step.
-  return add(z, mlp->forward(concat({z, q, dq_dt, dt}, 1)));
+  return add(z, mlp->forward(concat({z, proprio->q(q), proprio->action(dq_dt), proprio->dt(dt)}, 1)));
 }
 
 ErrorHead::ErrorHead(const WorldModelConfig& cfg_, Rng& rng) : cfg(cfg_) {

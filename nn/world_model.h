@@ -34,11 +34,29 @@ struct WorldModelConfig {
   int64_t action_dim = 7;
   int64_t in_channels = 33;  // 32 descriptor channels + 1 mask channel
   int64_t image_size = 32;   // square input maps
+  // Fixed affine maps that bring the joint state, the actions and Δt to unit scale before they meet the
+  // latent (ProprioNorm); their statistics come from the training split (train/proprio_stats.h). Off in
+  // the paper's model and the reference: there a·Δt (≈ 0.01 rad) enters f next to a unit-scale z.
+  bool normalize_proprio = false;
 
   // Small sizes for gradient checks; the code path is the paper's.
   static WorldModelConfig tiny();
   int64_t tokens() const { return history + 1; }
   int64_t token_in() const { return latent + q_dim + action_dim + 1; }  // [v, q, a_prev, dt]
+};
+
+// Buffers, identity by default: q ↦ (q − q_mean)·q_scale, action ↦ action·action_scale,
+// Δt ↦ (Δt − dt_mean)·dt_scale. Saved with the weights, so the runtime applies the training statistics.
+class ProprioNorm : public Module {
+ public:
+  ProprioNorm(int64_t q_dim, int64_t action_dim);
+  Tensor q(const Tensor& q) const;       // (…, q_dim)
+  Tensor action(const Tensor& a) const;  // (…, action_dim)
+  Tensor dt(const Tensor& dt) const;     // (…, 1)
+  // Sets the statistics: scale = 1/std (1/RMS for actions); a constant input (std ≈ 0) is only centred.
+  void set(const std::vector<double>& q_mean, const std::vector<double>& q_std,
+           const std::vector<double>& action_rms, double dt_mean, double dt_std);
+  Tensor q_mean, q_scale, action_scale, dt_mean, dt_scale;
 };
 
 // (N,C,S,S) -> (N,D) = LayerNorm(anchor + residual).
@@ -65,6 +83,7 @@ class TemporalEncoder : public Module {
   // never depends on the goal joint state.
   Tensor encode_goal(const Tensor& v_g) const;
   WorldModelConfig cfg;
+  std::shared_ptr<ProprioNorm> proprio;  // q, a_prev (rad/s), Δt of the tokens
   std::shared_ptr<Linear> tok;
   std::shared_ptr<PositionalEmbedding> pos;
   std::shared_ptr<TransformerEncoder> layers;
@@ -81,6 +100,7 @@ class Dynamics : public Module {
   // = z + MLP([z, q, dq_dt, dt]).
   Tensor forward(const Tensor& z, const Tensor& q, const Tensor& dq_dt, const Tensor& dt) const;
   WorldModelConfig cfg;
+  std::shared_ptr<ProprioNorm> proprio;  // q, q̇·Δt (rad), Δt
   std::shared_ptr<MLP> mlp;
 };
 

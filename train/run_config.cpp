@@ -118,6 +118,7 @@ nn::WorldModelConfig read_world_model_config(ConfigReader& r) {
   c.anchor_seed = uint64_t(r.integer_in("anchor_seed", 0, int64_t(1) << 62, int64_t(c.anchor_seed)));
   c.dynamics_hidden = r.integer_in("dynamics_hidden", 1, 1 << 16, c.dynamics_hidden);
   c.error_hidden = r.integer_in("error_hidden", 1, 1 << 16, c.error_hidden);
+  c.normalize_proprio = r.boolean("normalize_proprio", c.normalize_proprio);
   r.finish();
   return c;
 }
@@ -138,7 +139,8 @@ nlohmann::json world_model_config_json(const nn::WorldModelConfig& c) {
           {"q_dim", c.q_dim},
           {"action_dim", c.action_dim},
           {"in_channels", c.in_channels},
-          {"image_size", c.image_size}};
+          {"image_size", c.image_size},
+          {"normalize_proprio", c.normalize_proprio}};
 }
 
 nn::WorldModelConfig world_model_config_from_json(const nlohmann::json& j, const std::string& where) {
@@ -151,6 +153,7 @@ nn::WorldModelConfig world_model_config_from_json(const nlohmann::json& j, const
     c.dynamics_hidden = j.at("dynamics_hidden"), c.error_hidden = j.at("error_hidden");
     c.error_dim = j.at("error_dim"), c.q_dim = j.at("q_dim"), c.action_dim = j.at("action_dim");
     c.in_channels = j.at("in_channels"), c.image_size = j.at("image_size");
+    c.normalize_proprio = j.value("normalize_proprio", false);
   } catch (const nlohmann::json::exception& e) {
     throw std::runtime_error(where + ": malformed model config: " + e.what());
   }

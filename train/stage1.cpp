@@ -11,6 +11,7 @@
 #include "core/rng.h"
 #include "core/safetensors.h"
 #include "train/plot.h"
+#include "train/proprio_stats.h"
 #include "train/stage1_eval.h"
 
 namespace wm::train {
@@ -208,6 +209,8 @@ TrainResult train_stage1(const Stage1Config& cfg, const StageRunOptions& run) {
     throw std::runtime_error(features + ": inputs have " + std::to_string(train.channels) +
                              " channels, the model " + std::to_string(cfg.model.in_channels));
   nn::WorldModel model(cfg.model, cfg.loop.seed);
+  // A resumed run reads the same statistics back from its checkpoint.
+  if (cfg.model.normalize_proprio) fit_proprio_norm(model, train);
   Stage1Task task(model, train, val, cfg);
   TrainerOptions o;
   o.optim = cfg.optim, o.loop = cfg.loop;

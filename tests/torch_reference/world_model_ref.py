@@ -62,6 +62,11 @@ def main():
     for name, value in t.items():
         if name.startswith("param."):
             our_name = name[len("param."):]
+            if ".proprio." in our_name:  # input normalization buffers: identity in the paper's model
+                neutral = 0.0 if our_name.endswith("_mean") else 1.0
+                if not torch.all(value == neutral):
+                    raise ValueError(f"{our_name} is not the identity; the reference has no input normalization")
+                continue
             theirs = to_torch_name(our_name)
             if theirs not in state:
                 raise KeyError(f"{our_name} maps to {theirs}, which the reference does not have")
