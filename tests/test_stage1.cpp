@@ -13,6 +13,7 @@
 #include "core/safetensors.h"
 #include "data/labeler.h"
 #include "gradcheck.h"
+#include "stage_fixture.h"
 #include "train/collect.h"
 #include "train/stage1.h"
 #include "train/stage1_eval.h"
@@ -23,14 +24,8 @@ namespace fs = std::filesystem;
 
 namespace {
 
-const std::string kSource = WMVS_SOURCE_DIR;
-
 fs::path dir() {
-  static const fs::path d = [] {
-    fs::path p = fs::temp_directory_path() / "wmvs_test_stage1";
-    fs::create_directories(p);
-    return p;
-  }();
+  static const fs::path d = wm::testing::scratch_dir("wmvs_test_stage1");
   return d;
 }
 
@@ -44,34 +39,9 @@ std::string cli(const std::string& args, int* code, const std::string& env = "")
   return wm::testing::run_cli(args, code, (dir() / "cli_output.txt").string(), env);
 }
 
-// The tiny raw dataset, collected and labeled once. The raw file is then moved away: training must not
-// need it (it holds the simulator's ground truth; the feature file holds none). ctest runs every test in
-// its own process, so the fixture is kept on disk and reused while it is newer than this executable.
+// The tiny dataset (stage_fixture.h), built once per executable build and kept on disk.
 const std::string& features_path() {
-  static const std::string p = [] {
-    const fs::path fixture = dir() / "fixture", stamp = fixture / "complete";
-    const std::string raw = (fixture / "raw.h5").string(), out = (fixture / "features.h5").string();
-    if (fs::exists(stamp) && fs::last_write_time(stamp) > fs::last_write_time("/proc/self/exe")) return out;
-    fs::remove_all(fixture);
-    fs::create_directories(fixture);
-    const train::CollectConfig cfg = train::load_collect_config(kSource + "/configs/collect/tiny.json");
-    data::DatasetInfo info;
-    info.source = "simulator";
-    info.config_json = cfg.json;
-    info.planned = cfg.trajectories;
-    info.frame_rate = cfg.frame_rate;
-    info.jpeg_quality = cfg.jpeg_quality;
-    info.split = data::make_split(cfg.trajectories, cfg.split_seed);
-    auto w = data::RawDatasetWriter::create(raw, info);
-    std::atomic<bool> stop{false};
-    train::collect(cfg, *w, stop, {});
-    w->close();
-    EXPECT_TRUE(data::label_dataset(data::load_label_config(kSource + "/configs/label/tiny.json"), raw, out,
-                                    false, stop, {}));
-    fs::rename(raw, fixture / "raw_moved_away.h5");
-    std::ofstream(stamp) << "ok\n";
-    return out;
-  }();
+  static const std::string p = wm::testing::tiny_feature_file(dir());
   return p;
 }
 
@@ -122,19 +92,7 @@ nn::WorldModelConfig tiny_model() {
   return read_world_model_config(r);
 }
 
-std::vector<NamedTensor> tensors_of(const std::string& path) { return load_safetensors(path).tensors; }
-
-void expect_same_tensors(const std::string& a, const std::string& b) {
-  const auto x = tensors_of(a), y = tensors_of(b);
-  ASSERT_EQ(x.size(), y.size());
-  for (size_t i = 0; i < x.size(); ++i) {
-    ASSERT_EQ(x[i].name, y[i].name);
-    const Tensor p = x[i].tensor.contiguous(), q = y[i].tensor.contiguous();
-    ASSERT_EQ(p.shape(), q.shape()) << x[i].name;
-    ASSERT_EQ(0, std::memcmp(p.raw_data(), q.raw_data(), size_t(p.numel()) * dtype_size(p.dtype())))
-        << x[i].name << " differs";
-  }
-}
+using wm::testing::expect_same_tensors;
 
 }  // namespace
 

@@ -1,4 +1,5 @@
-// wmvs: the project's command-line tool. Subcommands: collect, data info, data import, label, label eval.
+// wmvs: the project's command-line tool. Subcommands: collect, data info, data import, label, label eval,
+// train, eval, eval-table.
 #include <atomic>
 #include <chrono>
 #include <csignal>
@@ -18,7 +19,10 @@
 #include "data/labeler.h"
 #include "data/raw_dataset.h"
 #include "train/collect.h"
+#include "train/plot.h"
 #include "train/stage1.h"
+#include "train/stage2.h"
+#include "train/stage2_eval.h"
 
 namespace {
 
@@ -41,10 +45,14 @@ const char* kUsage =
     "      validity; channel map and σ fitted on the training split.\n"
     "  label eval --features <features>.h5 --raw <raw>.h5 [--split all|train|val|test] [--json F]\n"
     "      Label accuracy against the simulator's ground truth (evaluation only).\n"
-    "  train --config configs/<paper|quick>/stage1.json [--features F] [--out DIR] [--resume]\n"
-    "      Train a stage from its config: early stopping on the validation split, checkpoints, metrics.\n"
-    "  eval --config <stage config> --split test [--features F] [--out DIR]\n"
+    "  train --config configs/<paper|quick>/stage<1|2>.json [--features F] [--out DIR] [--resume]\n"
+    "        [--world-model W]\n"
+    "      Train a stage from its config (\"stage\": 1 world model, 2 policy on the frozen Stage 1\n"
+    "      world model): early stopping on the validation split, checkpoints, metrics.\n"
+    "  eval --config <stage config> --split test [--features F] [--out DIR] [--world-model W]\n"
     "      Evaluate the trained stage on a split: Markdown + JSON report, training curves (PNG).\n"
+    "  eval-table --table out.md [--split test] [--features F] <stage 2 config>...\n"
+    "      Evaluate several Stage 2 runs (the full model and its ablations) into one comparison table.\n"
     "\n"
     "Every command takes --help.\n";
 
@@ -276,37 +284,53 @@ int config_stage(const std::string& path) {
   return int(root.integer_in("stage", 1, 2));
 }
 
-// --features and --out, shared by train and eval.
-wm::train::StageRunOptions stage_run_options(const Args& a) {
-  wm::train::StageRunOptions run;
+// --features, --out and --world-model (Stage 2), shared by train and eval.
+wm::train::Stage2RunOptions stage_run_options(const Args& a) {
+  wm::train::Stage2RunOptions run;
   if (auto it = a.opts.find("features"); it != a.opts.end()) run.features = it->second;
   if (auto it = a.opts.find("out"); it != a.opts.end()) run.out = it->second;
+  if (auto it = a.opts.find("world-model"); it != a.opts.end()) run.world_model = it->second;
   return run;
 }
 
 int cmd_train(int argc, char** argv) {
-  Args a = parse(argc, argv, 2, {"resume"}, {"config", "features", "out"});
+  Args a = parse(argc, argv, 2, {"resume"}, {"config", "features", "out", "world-model"});
   if (a.help) {
     std::printf(
-        "usage: wmvs train --config configs/<paper|quick>/stage1.json [--features F] [--out DIR] [--resume]\n"
-        "Trains the stage the config names (\"stage\": 1) on the feature file's training split, validating\n"
-        "every epoch on its validation split with early stopping. DIR (the config's \"out\" unless --out)\n"
-        "receives checkpoint.safetensors (resume state), best.safetensors (best validation weights),\n"
-        "metrics.jsonl and curves.png. Ctrl-C writes a checkpoint and exits 130; --resume continues it and\n"
-        "ends with the weights an uninterrupted run would have.\n");
+        "usage: wmvs train --config configs/<paper|quick>/stage<1|2>.json [--features F] [--out DIR] "
+        "[--resume]\n"
+        "                  [--world-model W]\n"
+        "Trains the stage the config names on the feature file's training split, validating every epoch on\n"
+        "its validation split with early stopping:\n"
+        "  \"stage\": 1  the world model (adapter, temporal encoder, dynamics, error head);\n"
+        "  \"stage\": 2  the policy, with the Stage 1 world model frozen: its config is world_model.config, "
+        "its\n"
+        "              weights world_model.weights (default <Stage 1 out>/best.safetensors; --world-model W\n"
+        "              overrides). Weights of another stage, model size or dataset are refused.\n"
+        "DIR (the config's \"out\" unless --out) receives checkpoint.safetensors (resume state),\n"
+        "best.safetensors (best validation weights), metrics.jsonl and curves.png. Ctrl-C writes a "
+        "checkpoint\n"
+        "and exits 130; --resume continues it and ends with the weights an uninterrupted run would have\n"
+        "(a Stage 2 resume also refuses a different world model).\n");
     return 0;
   }
   const std::string config = required(a, "config");
-  wm::train::StageRunOptions run = stage_run_options(a);
+  wm::train::Stage2RunOptions run = stage_run_options(a);
   run.resume = a.opts.count("resume") > 0;
   run.stop = &g_stop;
   std::signal(SIGINT, on_signal);
   std::signal(SIGTERM, on_signal);
-  if (config_stage(config) != 1)
-    throw std::invalid_argument(config + ": only Stage 1 training exists so far");
-  const wm::train::Stage1Config cfg = wm::train::load_stage1_config(config);
-  const wm::train::TrainResult r = wm::train::train_stage1(cfg, run);
-  const std::string dir = wm::train::run_dir(cfg.out, run, config);
+  wm::train::TrainResult r;
+  std::string dir;
+  if (config_stage(config) == 1) {
+    const wm::train::Stage1Config cfg = wm::train::load_stage1_config(config);
+    r = wm::train::train_stage1(cfg, run);
+    dir = wm::train::run_dir(cfg.out, run, config);
+  } else {
+    const wm::train::Stage2Config cfg = wm::train::load_stage2_config(config);
+    r = wm::train::train_stage2(cfg, run);
+    dir = wm::train::run_dir(cfg.out, run, config);
+  }
   if (r.interrupted) {
     std::fprintf(stderr, "interrupted at step %lld: continue with --resume\n", (long long)r.steps);
     return 130;
@@ -320,28 +344,71 @@ int cmd_train(int argc, char** argv) {
 }
 
 int cmd_eval(int argc, char** argv) {
-  Args a = parse(argc, argv, 2, {}, {"config", "features", "out", "split"});
+  Args a = parse(argc, argv, 2, {}, {"config", "features", "out", "split", "world-model"});
   if (a.help) {
     std::printf(
-        "usage: wmvs eval --config <stage config> --split test [--features F] [--out DIR]\n"
+        "usage: wmvs eval --config <stage config> --split test [--features F] [--out DIR] [--world-model W]\n"
         "Evaluates the best weights of the run the config names on a split (train, val or test; default "
         "test):\n"
         "Stage 1: next-latent smooth-L1 and cosine, per-component MAE of the current and predicted next "
         "error\n"
         "in σ units with the \"no change\" and \"mean\" baselines, per-trajectory Spearman ρ of d(ê) vs "
         "d(e),\n"
-        "and the sign accuracy of predicted progress. Writes eval_<split>.md/.json and curves.png into the\n"
-        "run directory and prints the Markdown.\n");
+        "and the sign accuracy of predicted progress.\n"
+        "Stage 2: action MAE / smooth-L1 per joint against the logged actions (with \"zero action\" and\n"
+        "\"training-mean action\" rows), L_next of the world model's predicted next error under the "
+        "policy's\n"
+        "action (and under the logged and a zero action), and the share of imagined K-step rollouts that\n"
+        "contract, d(ê_K) < d(ê_0) with ê_0 = g(z_t, z_g), and that satisfy the hinge of L_contract at "
+        "every\n"
+        "k, d(ê_k) <= ρ^k·d(e_t) + ε.\n"
+        "Writes eval_<split>.md/.json and curves.png into the run directory and prints the Markdown.\n"
+        "See also: wmvs eval-table (several Stage 2 runs in one table).\n");
     return 0;
   }
   const std::string config = required(a, "config");
-  const wm::train::StageRunOptions run = stage_run_options(a);
+  const wm::train::Stage2RunOptions run = stage_run_options(a);
   const std::string split = a.opts.count("split") ? a.opts["split"] : "test";
-  if (config_stage(config) != 1)
-    throw std::invalid_argument(config + ": only Stage 1 evaluation exists so far");
-  const wm::train::Stage1Config cfg = wm::train::load_stage1_config(config);
   std::string md;
-  wm::train::evaluate_stage1_run(cfg, run, split, &md);
+  if (config_stage(config) == 1)
+    wm::train::evaluate_stage1_run(wm::train::load_stage1_config(config), run, split, &md);
+  else
+    wm::train::evaluate_stage2_run(wm::train::load_stage2_config(config), run, split, &md);
+  std::printf("%s", md.c_str());
+  return 0;
+}
+
+int cmd_eval_table(int argc, char** argv) {
+  Args a = parse(argc, argv, 2, {}, {"features", "split", "table"});
+  if (a.help) {
+    std::printf(
+        "usage: wmvs eval-table --table out.md [--split test] [--features F] <stage 2 config>...\n"
+        "Evaluates the best weights of each Stage 2 run (each config's \"out\" and world model; what\n"
+        "wmvs eval --config C does, writing each run's eval_<split>.md/.json) and writes one Markdown "
+        "table,\n"
+        "a row per config in the order given: action MAE and smooth-L1, L_next, next-error MAE, the share "
+        "of\n"
+        "contracting imagined rollouts and of rollouts satisfying the hinge at every k, L_contract. E.g.\n"
+        "  wmvs eval-table --table runs/quick/stage2_table.md configs/quick/stage2.json \\\n"
+        "      configs/quick/stage2_no_future_alignment.json configs/quick/stage2_bc_only.json \\\n"
+        "      configs/quick/stage2_no_error_guidance.json\n"
+        "The table is written atomically and printed.\n");
+    return 0;
+  }
+  const std::string table = required(a, "table");
+  if (a.positional.empty()) throw std::invalid_argument("eval-table: name at least one Stage 2 config");
+  const std::string split = a.opts.count("split") ? a.opts["split"] : "test";
+  wm::train::Stage2RunOptions run;
+  if (a.opts.count("features")) run.features = a.opts["features"];
+  std::vector<std::pair<std::string, nlohmann::json>> rows;
+  for (const std::string& config : a.positional) {
+    if (config_stage(config) != 2) throw std::invalid_argument(config + ": eval-table takes Stage 2 configs");
+    std::fprintf(stderr, "eval-table: %s\n", config.c_str());
+    rows.emplace_back(
+        config, wm::train::evaluate_stage2_run(wm::train::load_stage2_config(config), run, split, nullptr));
+  }
+  const std::string md = wm::train::stage2_comparison_markdown(rows);
+  wm::train::write_text_atomic(table, md);
   std::printf("%s", md.c_str());
   return 0;
 }
@@ -361,6 +428,7 @@ int main(int argc, char** argv) {
     if (cmd == "label") return cmd_label(argc, argv);
     if (cmd == "train") return cmd_train(argc, argv);
     if (cmd == "eval") return cmd_eval(argc, argv);
+    if (cmd == "eval-table") return cmd_eval_table(argc, argv);
     std::fprintf(stderr, "wmvs: unknown command '%s'\n\n%s", cmd.c_str(), kUsage);
     return 2;
   } catch (const std::exception& e) {
