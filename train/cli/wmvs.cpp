@@ -323,6 +323,8 @@ int cmd_train(int argc, char** argv) {
   wm::train::TrainResult r;
   std::string dir;
   if (config_stage(config) == 1) {
+    if (!run.world_model.empty())
+      throw std::invalid_argument("--world-model is for Stage 2; " + config + " is a Stage 1 config");
     const wm::train::Stage1Config cfg = wm::train::load_stage1_config(config);
     r = wm::train::train_stage1(cfg, run);
     dir = wm::train::run_dir(cfg.out, run, config);
@@ -370,6 +372,8 @@ int cmd_eval(int argc, char** argv) {
   const wm::train::Stage2RunOptions run = stage_run_options(a);
   const std::string split = a.opts.count("split") ? a.opts["split"] : "test";
   std::string md;
+  if (config_stage(config) == 1 && !run.world_model.empty())
+    throw std::invalid_argument("--world-model is for Stage 2; " + config + " is a Stage 1 config");
   if (config_stage(config) == 1)
     wm::train::evaluate_stage1_run(wm::train::load_stage1_config(config), run, split, &md);
   else
