@@ -1,7 +1,7 @@
 #pragma once
-// The WM-VS Stage 2 policy (paper eq. 8, §III-D): a goal-conditioned Transformer that reads the current
-// latent z_t, the goal latent z_g, their difference and the joint history q_{t−h..t} and returns a joint
-// velocity command. The layout mirrors the PyTorch reference's Policy (shared/anchors/torch_wmvs.py):
+// The WM-VS Stage 2 policy (paper §III-D, eq. "policy"): a goal-conditioned Transformer that reads the
+// current latent z_t, the goal latent z_g, their difference and the joint history q_{t−h..t} and returns a
+// joint velocity command. The layout mirrors the PyTorch reference's Policy (shared/anchors/torch_wmvs.py):
 // tokens [P_z(z), P_g(z_g), P_e(z − z_g), P_q(q_{t−h}) … P_q(q_t)] plus a learned position table, a
 // pre-norm encoder stack without a mask, LayerNorm and a linear head on the first token.
 // tests/torch_reference/policy_ref.py holds the name mapping.

@@ -1,5 +1,5 @@
 #pragma once
-// The Stage 2 objective (paper eqs. 8–12, SPEC §6), the world model frozen:
+// The Stage 2 objective (paper §III-D, L_contract is its eq. 9; SPEC §6), the world model frozen:
 //   L = L_BC + λn·L_next + λc·L_contract + λ0·L_near
 //   z_t, z_g     the frozen adapter + encoder on frames t−h … t and on the goal image, without gradients
 //   imagined     a_{k−1} = π(z_{k−1}, z_g, q_hist),  z_k = f(z_{k−1}, q_{k−1}, a_{k−1}·Δt_t, Δt_t),
