@@ -152,7 +152,7 @@ class Stage2Task : public TrainingTask {
              const TrajectorySet& val, const Stage2Config& cfg)
       : wm_(wm), policy_(policy), train_(train), val_(val), cfg_(cfg) {
     batches_ = epoch_batches(train_, cfg_.loop.batch, cfg_.loop.windows_per_run, cfg_.loop.seed, 0,
-                             cfg_.loop.hindsight_goals);
+                             cfg_.loop.hindsight_goals, cfg_.loop.shift_cells);
   }
   nn::Module& trained_module() override { return policy_; }
   int64_t batches_per_epoch() const override { return int64_t(batches_.size()); }
@@ -160,7 +160,7 @@ class Stage2Task : public TrainingTask {
   Tensor loss(int64_t epoch, int64_t i, Scalars& terms) override {
     if (epoch != epoch_) {
       batches_ = epoch_batches(train_, cfg_.loop.batch, cfg_.loop.windows_per_run, cfg_.loop.seed, epoch,
-                               cfg_.loop.hindsight_goals);
+                               cfg_.loop.hindsight_goals, cfg_.loop.shift_cells);
       epoch_ = epoch;
     }
     const WindowBatch b = make_batch(train_, batches_.at(size_t(i)), wm_.cfg.history);
