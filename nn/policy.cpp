@@ -36,6 +36,7 @@ Policy::Policy(const PolicyConfig& cfg_, Rng& rng) : cfg(cfg_) {
                                TransformerConfig{cfg.latent, cfg.heads, cfg.ff, cfg.layers, false}, rng));
   norm = register_module("norm", std::make_shared<LayerNorm>(cfg.latent));
   head = register_module("head", std::make_shared<Linear>(cfg.latent, cfg.action_dim, rng));
+  proprio = register_module("proprio", std::make_shared<ProprioNorm>(cfg.q_dim, cfg.action_dim));
 }
 
 namespace {
@@ -55,10 +56,10 @@ Tensor Policy::forward(const Tensor& z, const Tensor& z_g, const Tensor& q_hist)
                                 q_hist.shape().str());
   // tokens (B, 3 + h+1, D): current, goal, difference, then the joint states oldest first.
   const Tensor tokens = concat({p_z->forward(z).unsqueeze(1), p_g->forward(z_g).unsqueeze(1),
-                                p_e->forward(sub(z, z_g)).unsqueeze(1), p_q->forward(q_hist)},
+                                p_e->forward(sub(z, z_g)).unsqueeze(1), p_q->forward(proprio->q(q_hist))},
                                1);
-  const Tensor x = layers->forward(pos->forward(tokens));  // (B, 3 + h+1, D), no mask
-  return head->forward(norm->forward(x.select(1, 0)));     // (B, action_dim)
+  const Tensor x = layers->forward(pos->forward(tokens));                          // (B, 3 + h+1, D), no mask
+  return proprio->action_from_unit(head->forward(norm->forward(x.select(1, 0))));  // (B, action_dim)
 }
 
 }  // namespace wm::nn

@@ -11,6 +11,7 @@
 #include "core/rng.h"
 #include "nn/layers.h"
 #include "nn/transformer.h"
+#include "nn/world_model.h"
 
 namespace wm::nn {
 
@@ -22,6 +23,10 @@ struct PolicyConfig {
   int history = 10;  // h: the joint history holds h+1 states
   int64_t q_dim = 7;
   int64_t action_dim = 7;
+  // q_hist enters and the action leaves in units of the training statistics (ProprioNorm buffers fitted by
+  // train/proprio_stats.h): the head then predicts O(1) numbers instead of ≈ 0.05 rad/s. Off in the
+  // paper's model and the reference.
+  bool normalize_proprio = false;
 
   // Small sizes for gradient checks; the code path is the paper's.
   static PolicyConfig tiny();
@@ -41,7 +46,8 @@ class Policy : public Module {
   std::shared_ptr<PositionalEmbedding> pos;  // (1, 3 + h+1, D)
   std::shared_ptr<TransformerEncoder> layers;
   std::shared_ptr<LayerNorm> norm;
-  std::shared_ptr<Linear> head;  // D -> action_dim
+  std::shared_ptr<Linear> head;          // D -> action_dim
+  std::shared_ptr<ProprioNorm> proprio;  // q_hist in, the action out (identity unless fitted)
 };
 
 }  // namespace wm::nn

@@ -58,6 +58,7 @@ ProprioNorm::ProprioNorm(int64_t q_dim, int64_t action_dim) {
 
 Tensor ProprioNorm::q(const Tensor& x) const { return mul(sub(x, q_mean), q_scale); }
 Tensor ProprioNorm::action(const Tensor& a) const { return mul(a, action_scale); }
+Tensor ProprioNorm::action_from_unit(const Tensor& u) const { return div(u, action_scale); }
 Tensor ProprioNorm::dt(const Tensor& x) const { return mul(sub(x, dt_mean), dt_scale); }
 
 void ProprioNorm::set(const std::vector<double>& qm, const std::vector<double>& qs,

@@ -50,9 +50,10 @@ struct WorldModelConfig {
 class ProprioNorm : public Module {
  public:
   ProprioNorm(int64_t q_dim, int64_t action_dim);
-  Tensor q(const Tensor& q) const;       // (…, q_dim)
-  Tensor action(const Tensor& a) const;  // (…, action_dim)
-  Tensor dt(const Tensor& dt) const;     // (…, 1)
+  Tensor q(const Tensor& q) const;                 // (…, q_dim)
+  Tensor action(const Tensor& a) const;            // (…, action_dim)
+  Tensor action_from_unit(const Tensor& u) const;  // the inverse of action()
+  Tensor dt(const Tensor& dt) const;               // (…, 1)
   // Sets the statistics: scale = 1/std (1/RMS for actions); a constant input (std ≈ 0) is only centred.
   void set(const std::vector<double>& q_mean, const std::vector<double>& q_std,
            const std::vector<double>& action_rms, double dt_mean, double dt_std);

@@ -15,6 +15,7 @@
 #include "gradcheck.h"
 #include "stage_fixture.h"
 #include "train/collect.h"
+#include "train/proprio_stats.h"
 #include "train/stage1.h"
 #include "train/stage1_eval.h"
 
@@ -337,6 +338,61 @@ TEST(Stage1Inputs, PoisonedDiagnosticsAndGroundTruthNeverReachTheLoss) {
                                                                    {x.e_t, y.e_t},
                                                                    {x.e_tp1, y.e_tp1}})
     EXPECT_EQ(0, std::memcmp(p.raw_data(), q.raw_data(), size_t(p.numel()) * 4));
+}
+
+TEST(Stage1Inputs, ProprioNormBringsTheTrainingInputsToUnitScaleAndTravelsWithTheWeights) {
+  const TrajectorySet& set = train_set();
+  nn::WorldModel model(tiny_model(), 3);
+  // Identity until fitted: the paper's model.
+  const WindowBatch b = make_batch(set, {{0, 2, -1}, {1, 5, -1}}, 10);
+  EXPECT_EQ(model.encoder->proprio->q(b.q).to_vector(), b.q.to_vector());
+  fit_proprio_norm(model, set);
+  // Over every training frame: normalized q has mean 0 and variance 1 per joint, actions RMS 1.
+  std::vector<float> q, a, step;
+  for (const ModelData& d : set.trajectories)
+    for (int64_t k = 0; k < d.frames; ++k)
+      for (int j = 0; j < 7; ++j) {
+        q.push_back(d.q[size_t(k * 7 + j)]);
+        if (k > 0) a.push_back(d.a_prev[size_t(k * 7 + j)]), step.push_back(a.back() * d.dt[size_t(k)]);
+      }
+  const int64_t nq = int64_t(q.size()) / 7, na = int64_t(a.size()) / 7;
+  auto moments = [](const Tensor& t, int j, double* mean, double* sq) {
+    const std::vector<double> v = t.to_vector();
+    double s = 0, s2 = 0;
+    const size_t n = v.size() / 7;
+    for (size_t i = 0; i < n; ++i) s += v[i * 7 + j], s2 += v[i * 7 + j] * v[i * 7 + j];
+    *mean = s / double(n), *sq = s2 / double(n);
+  };
+  const Tensor qn =
+      model.encoder->proprio->q(Tensor::from_vector(std::vector<double>(q.begin(), q.end()), {nq, 7}));
+  const Tensor an =
+      model.encoder->proprio->action(Tensor::from_vector(std::vector<double>(a.begin(), a.end()), {na, 7}));
+  const Tensor sn =
+      model.dyn->proprio->action(Tensor::from_vector(std::vector<double>(step.begin(), step.end()), {na, 7}));
+  for (int j = 0; j < 7; ++j) {
+    double m, sq;
+    moments(qn, j, &m, &sq);
+    EXPECT_NEAR(m, 0, 1e-4) << "joint " << j;
+    EXPECT_NEAR(sq, 1, 1e-3) << "joint " << j;
+    moments(an, j, &m, &sq);
+    EXPECT_NEAR(sq, 1, 1e-3) << "joint " << j;
+    moments(sn, j, &m, &sq);
+    EXPECT_NEAR(sq, 1, 1e-3) << "joint " << j;
+  }
+  // The statistics are buffers: saved with the weights, restored by name, never trained.
+  const std::string path = (dir() / "proprio.safetensors").string();
+  model.save(path);
+  nn::WorldModel other(tiny_model(), 3);
+  EXPECT_NE(other.dyn->proprio->action_scale.to_vector(), model.dyn->proprio->action_scale.to_vector());
+  other.load(path);
+  EXPECT_EQ(other.dyn->proprio->action_scale.to_vector(), model.dyn->proprio->action_scale.to_vector());
+  EXPECT_EQ(other.encoder->proprio->q_mean.to_vector(), model.encoder->proprio->q_mean.to_vector());
+  for (const NamedTensor& p : model.named_parameters())
+    EXPECT_EQ(p.name.find(".proprio."), std::string::npos);
+  // It changes what the model computes from the same batch.
+  nn::WorldModel plain(tiny_model(), 3);
+  const Stage1LossConfig cfg;
+  EXPECT_NE(stage1_forward(model, b, cfg).loss.item(), stage1_forward(plain, b, cfg).loss.item());
 }
 
 TEST(Stage1Train, SameSeedSameWeightsAndAKilledRunResumesExactly) {

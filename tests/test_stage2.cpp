@@ -19,6 +19,7 @@
 #include "gradcheck.h"
 #include "nn/policy.h"
 #include "stage_fixture.h"
+#include "train/proprio_stats.h"
 #include "train/stage1.h"
 #include "train/stage2.h"
 #include "train/stage2_eval.h"
@@ -203,7 +204,9 @@ TEST(PolicyStructure, PaperSizeMatchesTorchParameterCountAndLayout) {
   EXPECT_EQ(pi.head->weight.shape(), (Shape{7, 256}));
   EXPECT_EQ(pi.layers->layers.size(), 8u);
   EXPECT_FALSE(pi.layers->cfg.causal);
-  EXPECT_TRUE(pi.named_buffers().empty());
+  // The normalization buffers only, at identity (the reference has none).
+  ASSERT_EQ(pi.named_buffers().size(), 5u);
+  for (const NamedTensor& b : pi.named_buffers()) EXPECT_EQ(b.name.rfind("proprio.", 0), 0u) << b.name;
   nn::Policy a(nn::PolicyConfig::tiny(), 7), b(nn::PolicyConfig::tiny(), 7), c(nn::PolicyConfig::tiny(), 8);
   EXPECT_EQ(a.head->weight.to_vector(), b.head->weight.to_vector());
   EXPECT_NE(a.head->weight.to_vector(), c.head->weight.to_vector());
@@ -351,6 +354,33 @@ TEST(Stage2Loss, ContractGradientThroughTheFrozenWorldModelMatchesFiniteDifferen
 
 // K, ρ and ε are the configured ones: L_contract equals the hinge computed by hand from the imagined
 // distances; K = 1 and K = 3 give different objectives; a sample with m_t = 0 enters neither servo term.
+TEST(Stage2Loss, NormalizedPolicyReadsAndWritesTrainingUnitsAndBCComparesInThem) {
+  nn::WorldModel wm(tiny_model(), 4);
+  wm.freeze();
+  nn::Policy plain(tiny_policy(), 5), pi(tiny_policy(), 5);
+  fit_policy_norm(pi, train_set());
+  const WindowBatch b = make_batch(train_set(), {{0, 1, -1}, {1, 3, -1}, {2, 0, -1}}, 10);
+  const Stage2Latents z = stage2_latents(wm, b);
+  const Tensor q_hist = b.q.narrow(1, 0, b.L);
+  // π(q) = head((q − μ)/σ_q) · rms(a): the same weights as an unnormalized policy fed normalized joints.
+  const Tensor unit = plain.forward(z.z_t, z.z_g, pi.proprio->q(q_hist));
+  const Tensor a = pi.forward(z.z_t, z.z_g, q_hist);
+  const std::vector<double> u = unit.to_vector(), av = a.to_vector(),
+                            scale = pi.proprio->action_scale.to_vector();
+  for (size_t i = 0; i < u.size(); ++i)
+    EXPECT_NEAR(av[i], u[i] / scale[i % 7], 1e-6 * std::abs(av[i]) + 1e-9);
+  // L_BC in those units: smooth-L1 of (a_0 − a_t)·(1/rms(a)).
+  const Stage2LossConfig cfg;
+  const Stage2Outputs o = stage2_forward(wm, pi, b, cfg, &z);
+  const std::vector<double> a0 = o.a0.to_vector(), at = b.a_t.to_vector();
+  double want = 0;
+  for (size_t i = 0; i < a0.size(); ++i) {
+    const double d = std::abs(a0[i] - at[i]) * scale[i % 7];
+    want += d < cfg.beta ? 0.5 * d * d / cfg.beta : d - 0.5 * cfg.beta;
+  }
+  EXPECT_NEAR(o.l_bc.item(), want / double(a0.size()), 1e-6);
+}
+
 TEST(Stage2Loss, HorizonRateAndSlackAreTheConfiguredOnes) {
   nn::WorldModel wm(tiny_model(), 4);
   nn::Policy pi(tiny_policy(), 5);

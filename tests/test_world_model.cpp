@@ -116,8 +116,10 @@ TEST(WorldModelStructure, PaperSizeMatchesTorchParameterCount) {
   EXPECT_EQ(model.err->num_parameters(), 263684);
 
   auto buffers = model.named_buffers();
-  ASSERT_EQ(buffers.size(), 1u);
+  ASSERT_EQ(buffers.size(), 11u);  // the anchor, then the encoder's and the dynamics' ProprioNorm (5 each)
   EXPECT_EQ(buffers[0].name, "adapter.anchor_proj");
+  EXPECT_EQ(buffers[1].name, "encoder.proprio.q_mean");
+  EXPECT_EQ(buffers[10].name, "dyn.proprio.dt_scale");
   EXPECT_EQ(buffers[0].tensor.shape(), (Shape{2112, 256}));
   EXPECT_FALSE(buffers[0].tensor.requires_grad());
   bool in_state = false, in_params = false, qkv = false;
@@ -166,7 +168,8 @@ TEST(WorldModelStructure, SeedsAreDeterministic) {
   }
   for (size_t i = 0; i < sa.size(); ++i) {
     const std::string& n = sa[i].name;
-    bool fixed = n.find("norm") != std::string::npos || n.find(".gn") != std::string::npos;
+    bool fixed = n.find("norm") != std::string::npos || n.find(".gn") != std::string::npos ||
+                 n.find(".proprio.") != std::string::npos;  // statistics, not initialization
     if (n == "adapter.anchor_proj") {  // depends on anchor_seed only
       EXPECT_EQ(sa[i].tensor.to_vector(), sc[i].tensor.to_vector());
     } else if (!fixed) {

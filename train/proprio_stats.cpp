@@ -6,10 +6,14 @@
 
 namespace wm::train {
 
-void fit_proprio_norm(nn::WorldModel& model, const TrajectorySet& train) {
-  const int64_t J = model.cfg.q_dim;
-  if (model.cfg.action_dim != J)
-    throw std::invalid_argument("fit_proprio_norm: the model's action and joint dimensions differ");
+namespace {
+
+struct ProprioStats {
+  std::vector<double> q_mean, q_std, a_rms, step_rms;
+  double dt_mean = 0, dt_std = 0;
+};
+
+ProprioStats proprio_stats(const TrajectorySet& train, int64_t J) {
   std::vector<double> q_sum(J, 0), q_sq(J, 0), a_sq(J, 0), step_sq(J, 0);
   double n = 0, n_action = 0, dt_sum = 0, dt_sq = 0;
   for (const ModelData& d : train.trajectories)
@@ -37,8 +41,24 @@ void fit_proprio_norm(nn::WorldModel& model, const TrajectorySet& train) {
     step_rms[j] = std::sqrt(step_sq[j] / n_action);
   }
   const double dt_mean = dt_sum / n, dt_std = std::sqrt(std::max(0.0, dt_sq / n - dt_mean * dt_mean));
-  model.encoder->proprio->set(q_mean, q_std, a_rms, dt_mean, dt_std);
-  model.dyn->proprio->set(q_mean, q_std, step_rms, dt_mean, dt_std);
+  return {q_mean, q_std, a_rms, step_rms, dt_mean, dt_std};
+}
+
+}  // namespace
+
+void fit_proprio_norm(nn::WorldModel& model, const TrajectorySet& train) {
+  if (model.cfg.action_dim != model.cfg.q_dim)
+    throw std::invalid_argument("fit_proprio_norm: the model's action and joint dimensions differ");
+  const ProprioStats s = proprio_stats(train, model.cfg.q_dim);
+  model.encoder->proprio->set(s.q_mean, s.q_std, s.a_rms, s.dt_mean, s.dt_std);
+  model.dyn->proprio->set(s.q_mean, s.q_std, s.step_rms, s.dt_mean, s.dt_std);
+}
+
+void fit_policy_norm(nn::Policy& policy, const TrajectorySet& train) {
+  if (policy.cfg.action_dim != policy.cfg.q_dim)
+    throw std::invalid_argument("fit_policy_norm: the policy's action and joint dimensions differ");
+  const ProprioStats s = proprio_stats(train, policy.cfg.q_dim);
+  policy.proprio->set(s.q_mean, s.q_std, s.a_rms, 0.0, 0.0);
 }
 
 }  // namespace wm::train

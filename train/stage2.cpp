@@ -10,6 +10,7 @@
 #include "core/autograd.h"
 #include "core/safetensors.h"
 #include "train/plot.h"
+#include "train/proprio_stats.h"
 #include "train/stage2_eval.h"
 
 namespace wm::train {
@@ -27,6 +28,7 @@ nn::PolicyConfig read_policy_config(ConfigReader& r) {
     r.fail("heads", "latent (" + std::to_string(c.latent) + ") must be divisible by heads");
   c.ff = r.integer_in("ff", 1, 1 << 16, c.ff);
   c.history = int(r.integer_in("history", 0, 1000, c.history));
+  c.normalize_proprio = r.boolean("normalize_proprio", c.normalize_proprio);
   r.finish();
   return c;
 }
@@ -234,6 +236,8 @@ TrainResult train_stage2(const Stage2Config& cfg, const Stage2RunOptions& run) {
   const TrajectorySet train = TrajectorySet::load(*data.reader, info.split.train, cfg.data.action);
   const TrajectorySet val = TrajectorySet::load(*data.reader, info.split.val, cfg.data.action);
   nn::Policy policy(cfg.policy, cfg.loop.seed);
+  // A resumed run reads the same statistics back from its checkpoint.
+  if (cfg.policy.normalize_proprio) fit_policy_norm(policy, train);
   Stage2Task task(*wm, policy, train, val, cfg);
   TrainerOptions o;
   o.optim = cfg.optim, o.loop = cfg.loop;

@@ -106,11 +106,13 @@ Stage2Outputs stage2_forward(const nn::WorldModel& wm, const nn::Policy& policy,
     d_k.push_back(d);
     // [d(ê_k) − (ρ^k d(e_t) + ε)]_+
     hinges.push_back(relu(sub(d, add(mul(o.d_t, std::pow(cfg.rho, k)), cfg.epsilon))));
-    pen.push_back(mean(square(a), {-1}, true));  // (B, 1)
+    pen.push_back(mean(square(mul(a, policy.proprio->action_scale)), {-1}, true));  // (B, 1)
     z = n.z, q = n.q, q_hist = n.q_hist;
   }
   const Tensor hinge = concat(hinges, 1), penalty = concat(pen, 1);  // (B, K)
-  o.l_bc = smooth_l1_loss(o.a0, b.a_t, cfg.beta);
+  // Actions compared (and penalized) in the policy's action units: rad/s unless it normalizes them.
+  const Tensor& unit = policy.proprio->action_scale;  // (action_dim)
+  o.l_bc = smooth_l1_loss(mul(o.a0, unit), mul(b.a_t, unit), cfg.beta);
   o.l_next = masked_mean(smooth_l1_elementwise(o.e_hat_next, b.e_tp1, cfg.beta), mul(b.m_t, b.m_tp1));
   o.l_contract = masked_mean(hinge, b.m_t);                      // mean over k and the samples with m_t = 1
   const Tensor w_near = exp(mul(o.d_t, -1.0 / cfg.near_scale));  // (B, 1)

@@ -20,7 +20,7 @@ import sys
 import torch
 
 import safetensors_io as st
-from world_model_ref import _LAYER, to_torch_name
+from world_model_ref import _LAYER, is_identity_normalization, to_torch_name
 
 
 def policy_torch_name(name):
@@ -43,6 +43,8 @@ def load_into(module, tensors, prefix, mapping):
         if not name.startswith(prefix):
             continue
         our_name = name[len(prefix):]
+        if is_identity_normalization(our_name, value):
+            continue
         theirs = mapping(our_name)
         if theirs not in state:
             raise KeyError(f"{our_name} maps to {theirs}, which the reference does not have")

@@ -49,6 +49,16 @@ def to_torch_name(name):
     raise KeyError(name)
 
 
+def is_identity_normalization(name, value):
+    """Our ProprioNorm buffers, which the reference does not have: accepted only at their identity values."""
+    if ".proprio." not in name and not name.startswith("proprio."):
+        return False
+    neutral = 0.0 if name.endswith("_mean") else 1.0
+    if not torch.all(value == neutral):
+        raise ValueError(f"{name} is not the identity; the reference has no input normalization")
+    return True
+
+
 def main():
     ref_path, src, dst = sys.argv[1:4]
     spec = importlib.util.spec_from_file_location("torch_wmvs", ref_path)
@@ -62,10 +72,7 @@ def main():
     for name, value in t.items():
         if name.startswith("param."):
             our_name = name[len("param."):]
-            if ".proprio." in our_name:  # input normalization buffers: identity in the paper's model
-                neutral = 0.0 if our_name.endswith("_mean") else 1.0
-                if not torch.all(value == neutral):
-                    raise ValueError(f"{our_name} is not the identity; the reference has no input normalization")
+            if is_identity_normalization(our_name, value):
                 continue
             theirs = to_torch_name(our_name)
             if theirs not in state:
