@@ -1,5 +1,6 @@
 // Stage 1 end to end on the tiny simulated preset: windows and batches, the loss and its gradient in
 // float64, what may enter a batch, determinism, exact resume after a kill, evaluation, refusals.
+#include <H5Cpp.h>
 #include <gtest/gtest.h>
 
 #include <atomic>
@@ -492,6 +493,23 @@ TEST(Stage1Train, BadConfigsAndMismatchedDataAreRefusedWithTheReason) {
           &code);
   EXPECT_NE(code, 0);
   EXPECT_NE(log.find("/nonexistent/f.h5"), std::string::npos) << log;
+  // Shift augmentation on a feature file that predates the frame-size attributes.
+  const std::string old_file = (dir() / "no_frame_size.h5").string();
+  fs::copy_file(features_path(), old_file, fs::copy_options::overwrite_existing);
+  {
+    H5::H5File f(old_file, H5F_ACC_RDWR);
+    f.removeAttr("frame_width");
+    f.removeAttr("frame_height");
+  }
+  log = cli("train --config " + write_config("shift_old",
+                                             [&](nlohmann::json& j) {
+                                               j["data"]["features"] = old_file;
+                                               j["train"]["shift_cells"] = 2;
+                                             }),
+            &code);
+  EXPECT_NE(code, 0);
+  EXPECT_NE(log.find("no_frame_size.h5"), std::string::npos) << log;
+  EXPECT_NE(log.find("frame size"), std::string::npos) << log;
 
   // Resuming with a changed config is refused and leaves the run untouched.
   const std::string cfg = write_config("resume_a", [](nlohmann::json& j) { j["train"]["max_epochs"] = 1; });

@@ -204,6 +204,10 @@ TrainResult train_stage1(const Stage1Config& cfg, const StageRunOptions& run) {
         features + ": Stage 1 needs training and validation trajectories; the split has " +
         std::to_string(info.split.train.size()) + " and " + std::to_string(info.split.val.size()));
   const TrajectorySet train = TrajectorySet::load(*reader, info.split.train, cfg.data.action);
+  if (cfg.loop.shift_cells > 0 && (info.frame_width <= 0 || info.frame_height <= 0))
+    throw std::runtime_error(features +
+                             ": records no frame size (frame_width, frame_height), which "
+                             "train.shift_cells needs; label it again with this version");
   const TrajectorySet val = TrajectorySet::load(*reader, info.split.val, cfg.data.action);
   if (train.channels != cfg.model.in_channels)
     throw std::runtime_error(features + ": inputs have " + std::to_string(train.channels) +

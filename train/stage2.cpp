@@ -234,6 +234,10 @@ TrainResult train_stage2(const Stage2Config& cfg, const Stage2RunOptions& run) {
   const std::string weights = world_model_weights(cfg, run);
   const auto wm = load_frozen_world_model(cfg, weights, dataset_fingerprint(info), &wm_id);
   const TrajectorySet train = TrajectorySet::load(*data.reader, info.split.train, cfg.data.action);
+  if (cfg.loop.shift_cells > 0 && (info.frame_width <= 0 || info.frame_height <= 0))
+    throw std::runtime_error(data.features +
+                             ": records no frame size (frame_width, frame_height), which "
+                             "train.shift_cells needs; label it again with this version");
   const TrajectorySet val = TrajectorySet::load(*data.reader, info.split.val, cfg.data.action);
   nn::Policy policy(cfg.policy, cfg.loop.seed);
   // A resumed run reads the same statistics back from its checkpoint.
