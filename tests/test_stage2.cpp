@@ -540,14 +540,15 @@ TEST(Stage2Train, SameSeedSameWeightsAKilledRunResumesExactlyAndEvalReports) {
   {
     const SafetensorsFile f = load_safetensors(a + "/checkpoint.safetensors");
     nn::Policy pi(tiny_policy(), 0);
-    std::set<std::string> names;
+    std::set<std::string> names, state;  // parameters; parameters and buffers (the ProprioNorm statistics)
     for (const NamedTensor& t : pi.named_parameters()) names.insert(t.name);
+    for (const NamedTensor& t : pi.state_dict()) state.insert(t.name);
     int model = 0, optim = 0;
     for (const NamedTensor& t : f.tensors) {
       const bool m = t.name.rfind("model.", 0) == 0, o = t.name.rfind("optim.", 0) == 0;
       ASSERT_TRUE(m || o) << t.name;
       if (m) {
-        EXPECT_TRUE(names.count(t.name.substr(6))) << t.name;
+        EXPECT_TRUE(state.count(t.name.substr(6))) << t.name;
         ++model;
       }
       if (o && t.name != "optim.step") {
@@ -559,7 +560,7 @@ TEST(Stage2Train, SameSeedSameWeightsAKilledRunResumesExactlyAndEvalReports) {
         ++optim;
       }
     }
-    EXPECT_EQ(model, int(names.size()));
+    EXPECT_EQ(model, int(state.size()));
     EXPECT_GT(optim, 0);
     const CheckpointMeta meta = read_checkpoint_meta(f.metadata, "checkpoint");
     EXPECT_EQ(meta.stage, "stage2");

@@ -118,20 +118,12 @@ class Stage1Task : public TrainingTask {
  public:
   Stage1Task(nn::WorldModel& model, const TrajectorySet& train, const TrajectorySet& val,
              const Stage1Config& cfg)
-      : model_(model), train_(train), val_(val), cfg_(cfg) {
-    batches_ = epoch_batches(train_, cfg_.loop.batch, cfg_.loop.windows_per_run, cfg_.loop.seed, 0,
-                             cfg_.loop.hindsight_goals, cfg_.loop.shift_cells);
-  }
+      : model_(model), train_(train), val_(val), cfg_(cfg), batches_(train, cfg.loop) {}
   nn::Module& trained_module() override { return model_; }
-  int64_t batches_per_epoch() const override { return int64_t(batches_.size()); }
+  int64_t batches_per_epoch() const override { return batches_.size(); }
 
   Tensor loss(int64_t epoch, int64_t i, Scalars& terms) override {
-    if (epoch != epoch_) {
-      batches_ = epoch_batches(train_, cfg_.loop.batch, cfg_.loop.windows_per_run, cfg_.loop.seed, epoch,
-                               cfg_.loop.hindsight_goals, cfg_.loop.shift_cells);
-      epoch_ = epoch;
-    }
-    const WindowBatch b = make_batch(train_, batches_.at(size_t(i)), model_.cfg.history);
+    const WindowBatch b = make_batch(train_, batches_.get(epoch, i), model_.cfg.history);
     const Stage1Outputs o = stage1_forward(model_, b, cfg_.loss);
     terms = {{"l_z_smooth_l1", o.l_z_smooth_l1.item()},
              {"l_z_cosine", o.l_z_cosine.item()},
@@ -187,8 +179,7 @@ class Stage1Task : public TrainingTask {
   nn::WorldModel& model_;
   const TrajectorySet &train_, &val_;
   const Stage1Config& cfg_;
-  std::vector<std::vector<WindowRef>> batches_;
-  int64_t epoch_ = 0;
+  EpochBatches batches_;
 };
 
 }  // namespace

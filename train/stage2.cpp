@@ -152,20 +152,12 @@ class Stage2Task : public TrainingTask {
  public:
   Stage2Task(const nn::WorldModel& wm, nn::Policy& policy, const TrajectorySet& train,
              const TrajectorySet& val, const Stage2Config& cfg)
-      : wm_(wm), policy_(policy), train_(train), val_(val), cfg_(cfg) {
-    batches_ = epoch_batches(train_, cfg_.loop.batch, cfg_.loop.windows_per_run, cfg_.loop.seed, 0,
-                             cfg_.loop.hindsight_goals, cfg_.loop.shift_cells);
-  }
+      : wm_(wm), policy_(policy), train_(train), val_(val), cfg_(cfg), batches_(train, cfg.loop) {}
   nn::Module& trained_module() override { return policy_; }
-  int64_t batches_per_epoch() const override { return int64_t(batches_.size()); }
+  int64_t batches_per_epoch() const override { return batches_.size(); }
 
   Tensor loss(int64_t epoch, int64_t i, Scalars& terms) override {
-    if (epoch != epoch_) {
-      batches_ = epoch_batches(train_, cfg_.loop.batch, cfg_.loop.windows_per_run, cfg_.loop.seed, epoch,
-                               cfg_.loop.hindsight_goals, cfg_.loop.shift_cells);
-      epoch_ = epoch;
-    }
-    const WindowBatch b = make_batch(train_, batches_.at(size_t(i)), wm_.cfg.history);
+    const WindowBatch b = make_batch(train_, batches_.get(epoch, i), wm_.cfg.history);
     const Stage2Outputs o = stage2_forward(wm_, policy_, b, cfg_.loss);
     terms = {{"l_bc", o.l_bc.item()},
              {"l_next", o.l_next.item()},
@@ -216,8 +208,7 @@ class Stage2Task : public TrainingTask {
   nn::Policy& policy_;
   const TrajectorySet &train_, &val_;
   const Stage2Config& cfg_;
-  std::vector<std::vector<WindowRef>> batches_;
-  int64_t epoch_ = 0;
+  EpochBatches batches_;
 };
 
 }  // namespace

@@ -293,6 +293,20 @@ std::vector<std::vector<WindowRef>> epoch_batches(const TrajectorySet& set, int6
   return batches;
 }
 
+EpochBatches::EpochBatches(const TrajectorySet& set, const LoopConfig& loop) : set_(set), loop_(loop) {
+  batches_ = epoch_batches(set_, loop_.batch, loop_.windows_per_run, loop_.seed, 0, loop_.hindsight_goals,
+                           loop_.shift_cells);
+}
+
+const std::vector<WindowRef>& EpochBatches::get(int64_t epoch, int64_t i) {
+  if (epoch != epoch_) {
+    batches_ = epoch_batches(set_, loop_.batch, loop_.windows_per_run, loop_.seed, epoch,
+                             loop_.hindsight_goals, loop_.shift_cells);
+    epoch_ = epoch;
+  }
+  return batches_.at(size_t(i));
+}
+
 std::vector<std::vector<WindowRef>> ordered_batches(const TrajectorySet& set, int64_t batch) {
   std::vector<std::vector<WindowRef>> batches;
   for (const WindowRef& w : set.all_windows()) {

@@ -91,6 +91,21 @@ WindowBatch make_batch(const TrajectorySet& set, const std::vector<WindowRef>& w
 std::vector<std::vector<WindowRef>> epoch_batches(const TrajectorySet& set, int64_t batch, int64_t run,
                                                   uint64_t seed, int64_t epoch,
                                                   double hindsight_probability = 0, int shift_cells = 0);
+// The training batches of the current epoch, drawn by epoch_batches from the loop config and redrawn
+// when a new epoch is asked for: what a training task indexes by (epoch, batch).
+class EpochBatches {
+ public:
+  EpochBatches(const TrajectorySet& set, const LoopConfig& loop);
+  const std::vector<WindowRef>& get(int64_t epoch, int64_t i);
+  int64_t size() const { return int64_t(batches_.size()); }
+
+ private:
+  const TrajectorySet& set_;
+  LoopConfig loop_;
+  int64_t epoch_ = 0;
+  std::vector<std::vector<WindowRef>> batches_;
+};
+
 // Every window once, in order, cut into batches (validation and evaluation).
 std::vector<std::vector<WindowRef>> ordered_batches(const TrajectorySet& set, int64_t batch);
 
