@@ -242,7 +242,17 @@ void load_stage1_weights(nn::WorldModel& model, const std::string& path, const S
                              meta.config.value("model", nlohmann::json()).dump() + ", the config " +
                              cfg.path + " says " + cfg.identity.value("model", nlohmann::json()).dump());
   check_fingerprint(meta.fingerprint, fingerprint, path);
-  model.load_state_dict(f, true);
+  try {
+    model.load_state_dict(f, true);
+  } catch (const std::exception& e) {
+    const std::string what = e.what();
+    // Weights from before the input-normalization buffers existed lack exactly those names.
+    if (what.find(".proprio.") != std::string::npos && what.find("missing") != std::string::npos)
+      throw std::runtime_error(what +
+                               " (written by an older version, before the world model kept its input "
+                               "statistics: train it again)");
+    throw;
+  }
 }
 
 nlohmann::json evaluate_stage1_run(const Stage1Config& cfg, const StageRunOptions& run,
