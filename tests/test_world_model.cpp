@@ -170,7 +170,7 @@ TEST(WorldModelStructure, SeedsAreDeterministic) {
     const std::string& n = sa[i].name;
     bool fixed = n.find("norm") != std::string::npos || n.find(".gn") != std::string::npos ||
                  n.find(".proprio.") != std::string::npos;  // statistics, not initialization
-    if (n == "adapter.anchor_proj") {  // depends on anchor_seed only
+    if (n == "adapter.anchor_proj") {                       // depends on anchor_seed only
       EXPECT_EQ(sa[i].tensor.to_vector(), sc[i].tensor.to_vector());
     } else if (!fixed) {
       EXPECT_NE(sa[i].tensor.to_vector(), sc[i].tensor.to_vector()) << n;

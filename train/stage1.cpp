@@ -108,6 +108,25 @@ std::string features_path(const DataConfig& data, const StageRunOptions& run,
   return p;
 }
 
+const std::vector<int64_t>& split_indices(const data::FeatureInfo& info, const std::string& split,
+                                          const std::string& features) {
+  const std::vector<int64_t>* indices = split == "train"  ? &info.split.train
+                                        : split == "val"  ? &info.split.val
+                                        : split == "test" ? &info.split.test
+                                                          : nullptr;
+  if (!indices) throw std::invalid_argument("--split must be train, val or test, got '" + split + "'");
+  if (indices->empty()) throw std::runtime_error(features + ": the " + split + " split is empty");
+  return *indices;
+}
+
+void write_eval_report(const std::string& dir, const std::string& split, const nlohmann::json& report,
+                       const std::string& markdown, const std::string& plot_title) {
+  write_text_atomic((fs::path(dir) / ("eval_" + split + ".json")).string(), report.dump(2) + "\n");
+  write_text_atomic((fs::path(dir) / ("eval_" + split + ".md")).string(), markdown);
+  plot_training_curves((fs::path(dir) / "metrics.jsonl").string(), (fs::path(dir) / "curves.png").string(),
+                       plot_title);
+}
+
 std::string run_dir(const std::string& out, const StageRunOptions& run, const std::string&) {
   return run.out.empty() ? out : run.out;
 }
@@ -262,12 +281,7 @@ nlohmann::json evaluate_stage1_run(const Stage1Config& cfg, const StageRunOption
   const auto reader = data::FeatureDatasetReader::open(features);
   const data::FeatureInfo& info = reader->info();
   check_dataset(cfg.data, cfg.model, info, features);
-  const std::vector<int64_t>* indices = split == "train"  ? &info.split.train
-                                        : split == "val"  ? &info.split.val
-                                        : split == "test" ? &info.split.test
-                                                          : nullptr;
-  if (!indices) throw std::invalid_argument("--split must be train, val or test, got '" + split + "'");
-  if (indices->empty()) throw std::runtime_error(features + ": the " + split + " split is empty");
+  const std::vector<int64_t>* indices = &split_indices(info, split, features);
   const std::string dir = run_dir(cfg.out, run, cfg.path);
   const std::string weights = (fs::path(dir) / "best.safetensors").string();
   nn::WorldModel model(cfg.model, cfg.loop.seed);
@@ -281,10 +295,7 @@ nlohmann::json evaluate_stage1_run(const Stage1Config& cfg, const StageRunOption
   report["features"] = features;
   report["config"] = cfg.path;
   const std::string md = stage1_report_markdown(report);
-  write_text_atomic((fs::path(dir) / ("eval_" + split + ".json")).string(), report.dump(2) + "\n");
-  write_text_atomic((fs::path(dir) / ("eval_" + split + ".md")).string(), md);
-  plot_training_curves((fs::path(dir) / "metrics.jsonl").string(), (fs::path(dir) / "curves.png").string(),
-                       "Stage 1: " + cfg.path);
+  write_eval_report(dir, split, report, md, "Stage 1: " + cfg.path);
   if (markdown) *markdown = md;
   return report;
 }

@@ -59,6 +59,13 @@ nlohmann::json evaluate_stage1_run(const Stage1Config& cfg, const StageRunOption
 void load_stage1_weights(nn::WorldModel& model, const std::string& path, const Stage1Config& cfg,
                          const nlohmann::json& fingerprint);
 
+// The trajectories of `split` ("train", "val" or "test"); refuses another name or an empty split.
+const std::vector<int64_t>& split_indices(const data::FeatureInfo& info, const std::string& split,
+                                          const std::string& features_path);
+// Writes eval_<split>.json / .md atomically into the run directory and redraws its curves.png.
+void write_eval_report(const std::string& dir, const std::string& split, const nlohmann::json& report,
+                       const std::string& markdown, const std::string& plot_title);
+
 // The paths a run uses after overrides.
 std::string features_path(const DataConfig& data, const StageRunOptions& run, const std::string& config_path);
 std::string run_dir(const std::string& out, const StageRunOptions& run, const std::string& config_path);

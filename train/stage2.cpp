@@ -261,12 +261,7 @@ nlohmann::json evaluate_stage2_run(const Stage2Config& cfg, const Stage2RunOptio
   if (cfg.loop.threads > 0) omp_set_num_threads(cfg.loop.threads);
   const Sets data = open_data(cfg, run);
   const data::FeatureInfo& info = data.reader->info();
-  const std::vector<int64_t>* indices = split == "train"  ? &info.split.train
-                                        : split == "val"  ? &info.split.val
-                                        : split == "test" ? &info.split.test
-                                                          : nullptr;
-  if (!indices) throw std::invalid_argument("--split must be train, val or test, got '" + split + "'");
-  if (indices->empty()) throw std::runtime_error(data.features + ": the " + split + " split is empty");
+  const std::vector<int64_t>* indices = &split_indices(info, split, data.features);
   std::string wm_id;
   const std::string wm_weights = world_model_weights(cfg, run);
   const auto wm = load_frozen_world_model(cfg, wm_weights, dataset_fingerprint(info), &wm_id);
@@ -300,10 +295,7 @@ nlohmann::json evaluate_stage2_run(const Stage2Config& cfg, const Stage2RunOptio
   report["config"] = cfg.path;
   report["predicted_error_gain"] = cfg.predicted_error_gain;
   const std::string md = stage2_report_markdown(report);
-  write_text_atomic((fs::path(dir) / ("eval_" + split + ".json")).string(), report.dump(2) + "\n");
-  write_text_atomic((fs::path(dir) / ("eval_" + split + ".md")).string(), md);
-  plot_training_curves((fs::path(dir) / "metrics.jsonl").string(), (fs::path(dir) / "curves.png").string(),
-                       "Stage 2: " + cfg.path);
+  write_eval_report(dir, split, report, md, "Stage 2: " + cfg.path);
   if (markdown) *markdown = md;
   return report;
 }
