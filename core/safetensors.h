@@ -12,6 +12,7 @@
 #include <string>
 #include <vector>
 
+#include "core/safetensors_format.h"
 #include "core/tensor.h"
 
 namespace wm {
@@ -51,12 +52,5 @@ SafetensorsFile load_safetensors(const std::string& path);
 //   "weights.safetensors: tensor 'enc.0.w' has shape (4,3), expected (4,4); missing tensors: 'enc.1.b'".
 void load_into(const SafetensorsFile& f, const std::vector<NamedTensor>& targets, bool strict,
                const std::string& path_for_errors);
-
-// IEEE binary16 and bfloat16 conversions. The widening ones are exact (subnormals, infinities and NaN
-// payloads included); the narrowing ones round to nearest even and keep NaNs quiet.
-float half_to_float(uint16_t h);
-float bf16_to_float(uint16_t b);
-uint16_t float_to_half(float f);
-uint16_t float_to_bf16(float f);
 
 }  // namespace wm
