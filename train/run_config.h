@@ -67,9 +67,6 @@ OptimConfig read_optim_config(ConfigReader& optim);
 LoopConfig read_loop_config(ConfigReader& loop);
 // Sizes of the world model; absent keys keep the paper's.
 nn::WorldModelConfig read_world_model_config(ConfigReader& model);
-nlohmann::json world_model_config_json(const nn::WorldModelConfig& cfg);
-// Inverse of world_model_config_json, for the config stored in a checkpoint.
-nn::WorldModelConfig world_model_config_from_json(const nlohmann::json& j, const std::string& where);
 
 const char* action_source_name(ActionSource a);
 

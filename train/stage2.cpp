@@ -17,8 +17,6 @@ namespace wm::train {
 
 namespace fs = std::filesystem;
 
-namespace {
-
 nn::PolicyConfig read_policy_config(ConfigReader& r) {
   nn::PolicyConfig c;
   c.latent = r.integer_in("latent", 1, 1 << 14, c.latent);
@@ -32,8 +30,6 @@ nn::PolicyConfig read_policy_config(ConfigReader& r) {
   r.finish();
   return c;
 }
-
-}  // namespace
 
 Stage2Config load_stage2_config(const std::string& path) {
   const nlohmann::json raw = load_config_with_base(path);

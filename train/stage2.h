@@ -43,6 +43,8 @@ struct Stage2Config {
 
 // Reads configs/{paper,quick}/stage2*.json strictly ("stage": 2), and the Stage 1 config it names.
 Stage2Config load_stage2_config(const std::string& path);
+// The "policy" object of a Stage 2 config; absent keys keep the paper's sizes.
+nn::PolicyConfig read_policy_config(ConfigReader& policy);
 
 struct Stage2RunOptions : StageRunOptions {
   std::string world_model;  // overrides world_model.weights when not empty

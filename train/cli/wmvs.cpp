@@ -19,6 +19,7 @@
 #include "data/labeler.h"
 #include "data/raw_dataset.h"
 #include "train/collect.h"
+#include "train/export.h"
 #include "train/plot.h"
 #include "train/stage1.h"
 #include "train/stage2.h"
@@ -53,6 +54,9 @@ const char* kUsage =
     "      Evaluate the trained stage on a split: Markdown + JSON report, training curves (PNG).\n"
     "  eval-table --table out.md [--split test] [--features F] <stage 2 config>...\n"
     "      Evaluate several Stage 2 runs (the full model and its ablations) into one comparison table.\n"
+    "  export --stage1 <weights> --stage2 <weights> --features <features>.h5 --out model.wmvs\n"
+    "      Freeze the world model, the policy and the feature file's perception settings into the\n"
+    "      one file the runtime (wmvs-servo) reads.\n"
     "\n"
     "Every command takes --help.\n";
 
@@ -417,6 +421,27 @@ int cmd_eval_table(int argc, char** argv) {
   return 0;
 }
 
+int cmd_export(int argc, char** argv) {
+  Args a = parse(argc, argv, 2, {}, {"stage1", "stage2", "features", "out"});
+  if (a.help) {
+    std::printf(
+        "usage: wmvs export --stage1 <run1>/best.safetensors --stage2 <run2>/best.safetensors \\\n"
+        "                   --features <features>.h5 --out model.wmvs\n"
+        "Writes the runtime model: the frozen adapter, encoder, dynamics, error head and policy weights,\n"
+        "the model configs, σ, the channel map, the backbone's identity and the tracker settings of the\n"
+        "feature file, a format version and a checksum, as safetensors with JSON metadata (PyTorch's\n"
+        "safetensors.torch.load_file reads it). Refuses weights of the wrong stage, a policy trained\n"
+        "against another world model, and a feature file other than the one they were trained on.\n"
+        "The file is written atomically.\n");
+    return 0;
+  }
+  wm::train::ExportRequest r{required(a, "stage1"), required(a, "stage2"), required(a, "features"),
+                             required(a, "out")};
+  const std::string checksum = wm::train::export_model(r);
+  std::printf("wrote %s (%s)\n", r.out.c_str(), checksum.c_str());
+  return 0;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -433,6 +458,7 @@ int main(int argc, char** argv) {
     if (cmd == "train") return cmd_train(argc, argv);
     if (cmd == "eval") return cmd_eval(argc, argv);
     if (cmd == "eval-table") return cmd_eval_table(argc, argv);
+    if (cmd == "export") return cmd_export(argc, argv);
     std::fprintf(stderr, "wmvs: unknown command '%s'\n\n%s", cmd.c_str(), kUsage);
     return 2;
   } catch (const std::exception& e) {

@@ -1,0 +1,158 @@
+#include "nn/inference/kernels.h"
+
+#include <algorithm>
+#include <cassert>
+#include <cmath>
+
+#include "core/gemm.h"
+#include "core/simd_math.h"
+
+namespace wm::nn::inference {
+
+void linear(const float* x, int64_t M, int64_t K, const float* w, const float* b, int64_t N, float* y) {
+  // x (M,K), w (N,K) read transposed, y (M,N)
+  if (b) {
+    for (int64_t i = 0; i < M; ++i) std::copy(b, b + N, y + i * N);
+    gemm::sgemm(M, N, K, 1.0f, x, K, 1, w, 1, K, 1.0f, y, N, 1);
+  } else {
+    gemm::sgemm(M, N, K, 1.0f, x, K, 1, w, 1, K, 0.0f, y, N, 1);
+  }
+}
+
+void layer_norm(const float* x, int64_t M, int64_t C, const float* w, const float* b, float eps, float* y) {
+  // x, y (M,C)
+  for (int64_t r = 0; r < M; ++r) {
+    const float* xr = x + r * C;
+    float* yr = y + r * C;
+    double s = 0;
+    for (int64_t c = 0; c < C; ++c) s += xr[c];
+    const double mean = s / double(C);
+    double v = 0;
+    for (int64_t c = 0; c < C; ++c) v += (xr[c] - mean) * (xr[c] - mean);
+    const float mu = float(mean), inv = float(1.0 / std::sqrt(v / double(C) + double(eps)));
+#pragma omp simd
+    for (int64_t c = 0; c < C; ++c) yr[c] = (xr[c] - mu) * inv * w[c] + b[c];
+  }
+}
+
+void gelu_inplace(float* x, int64_t n) { simd::gelu(x, x, n); }
+
+void add_inplace(float* x, const float* y, int64_t n) {
+#pragma omp simd
+  for (int64_t i = 0; i < n; ++i) x[i] += y[i];
+}
+
+void self_attention(const float* qkv, int64_t L, int64_t D, int heads, bool causal, int64_t q_begin,
+                    int64_t q_end, float* out, float* scores) {
+  // qkv (L,3D): q at column 0, k at D, v at 2D; out (q_end − q_begin, D)
+  assert(heads > 0 && D % heads == 0);
+  const int64_t Dh = D / heads, row = 3 * D;
+  const float scale = 1.0f / std::sqrt(float(Dh));
+  for (int h = 0; h < heads; ++h) {
+    const int64_t off = int64_t(h) * Dh;
+    for (int64_t i = q_begin; i < q_end; ++i) {
+      const float* q = qkv + i * row + off;
+      const int64_t keys = causal ? i + 1 : L;
+      float mx = -INFINITY;
+      for (int64_t j = 0; j < keys; ++j) {
+        const float* k = qkv + j * row + D + off;
+        float s = 0;
+#pragma omp simd reduction(+ : s)
+        for (int64_t d = 0; d < Dh; ++d) s += q[d] * k[d];
+        scores[j] = s * scale;
+        mx = std::max(mx, scores[j]);
+      }
+      float total = 0;
+      for (int64_t j = 0; j < keys; ++j) total += (scores[j] = std::exp(scores[j] - mx));
+      const float inv = 1.0f / total;
+      float* o = out + (i - q_begin) * D + off;
+      std::fill(o, o + Dh, 0.0f);
+      for (int64_t j = 0; j < keys; ++j) {
+        const float* v = qkv + j * row + 2 * D + off;
+        const float p = scores[j] * inv;
+#pragma omp simd
+        for (int64_t d = 0; d < Dh; ++d) o[d] += p * v[d];
+      }
+    }
+  }
+}
+
+void depthwise_conv3x3(const float* x, int64_t C, int64_t S, int stride, const float* w, const float* b,
+                       float* y) {
+  // x (C,S,S), w (C,1,3,3), y (C,So,So)
+  const int64_t So = (S - 1) / stride + 1;
+  for (int64_t c = 0; c < C; ++c) {
+    const float* xc = x + c * S * S;
+    const float* wc = w + c * 9;
+    float* yc = y + c * So * So;
+    for (int64_t oy = 0; oy < So; ++oy)
+      for (int64_t ox = 0; ox < So; ++ox) {
+        float acc = b ? b[c] : 0.0f;
+        for (int ky = 0; ky < 3; ++ky) {
+          const int64_t iy = oy * stride + ky - 1;
+          if (iy < 0 || iy >= S) continue;
+          for (int kx = 0; kx < 3; ++kx) {
+            const int64_t ix = ox * stride + kx - 1;
+            if (ix < 0 || ix >= S) continue;
+            acc += wc[ky * 3 + kx] * xc[iy * S + ix];
+          }
+        }
+        yc[oy * So + ox] = acc;
+      }
+  }
+}
+
+void pointwise_conv(const float* x, int64_t C_in, int64_t P, const float* w, const float* b, int64_t C_out,
+                    float* y) {
+  // y (C_out,P) = w (C_out,C_in) · x (C_in,P) + b
+  if (b)
+    for (int64_t o = 0; o < C_out; ++o) std::fill(y + o * P, y + (o + 1) * P, b[o]);
+  gemm::sgemm(C_out, P, C_in, 1.0f, w, C_in, 1, x, P, 1, b ? 1.0f : 0.0f, y, P, 1);
+}
+
+void group_norm_gelu(const float* x, int64_t C, int64_t P, int groups, const float* w, const float* b,
+                     float eps, float* y) {
+  // x, y (C,P); group g holds channels [g·C/groups, (g+1)·C/groups)
+  assert(groups > 0 && C % groups == 0);
+  const int64_t Cg = C / groups, M = Cg * P;
+  for (int g = 0; g < groups; ++g) {
+    const float* xg = x + int64_t(g) * M;
+    float* yg = y + int64_t(g) * M;
+    // Statistics in double, as the training op.
+    double s = 0;
+    for (int64_t i = 0; i < M; ++i) s += double(xg[i]);
+    const double mu_d = s / double(M);
+    double v = 0;
+    for (int64_t i = 0; i < M; ++i) {
+      const double d = double(xg[i]) - mu_d;
+      v += d * d;
+    }
+    const float mu = float(mu_d), r = float(1.0 / std::sqrt(v / double(M) + double(eps)));
+    for (int64_t c = 0; c < Cg; ++c) {
+      const int64_t ch = int64_t(g) * Cg + c;
+      const float a = r * w[ch], sh = b[ch] - mu * r * w[ch];
+      const float* xc = xg + c * P;
+      float* yc = yg + c * P;
+#pragma omp simd
+      for (int64_t i = 0; i < P; ++i) yc[i] = xc[i] * a + sh;
+      gelu_inplace(yc, P);
+    }
+  }
+}
+
+void adaptive_avg_pool(const float* x, int64_t C, int64_t S, int64_t p, float* y) {
+  // x (C,S,S) -> y (C,p,p)
+  for (int64_t c = 0; c < C; ++c)
+    for (int64_t i = 0; i < p; ++i) {
+      const int64_t y0 = i * S / p, y1 = ((i + 1) * S + p - 1) / p;
+      for (int64_t j = 0; j < p; ++j) {
+        const int64_t x0 = j * S / p, x1 = ((j + 1) * S + p - 1) / p;
+        float s = 0;
+        for (int64_t yy = y0; yy < y1; ++yy)
+          for (int64_t xx = x0; xx < x1; ++xx) s += x[(c * S + yy) * S + xx];
+        y[(c * p + i) * p + j] = s / float((y1 - y0) * (x1 - x0));
+      }
+    }
+}
+
+}  // namespace wm::nn::inference
