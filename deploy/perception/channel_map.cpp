@@ -14,6 +14,12 @@ namespace wm::deploy {
 
 void ChannelMap::adapter_input(const DescriptorGrid& grid, const std::vector<float>& grid_mask,
                                float* out) const {
+  std::vector<float> centred(static_cast<size_t>(dim));
+  adapter_input(grid, grid_mask, out, centred.data());
+}
+
+void ChannelMap::adapter_input(const DescriptorGrid& grid, const std::vector<float>& grid_mask, float* out,
+                               float* centred) const {
   if (grid.dim != dim)
     throw std::invalid_argument("ChannelMap: descriptors have " + std::to_string(grid.dim) +
                                 " channels, the map was fitted on " + std::to_string(dim));
@@ -21,14 +27,13 @@ void ChannelMap::adapter_input(const DescriptorGrid& grid, const std::vector<flo
     throw std::invalid_argument("ChannelMap: grid mask has " + std::to_string(grid_mask.size()) +
                                 " cells, expected 1024");
   // out (33, 32·32): out[k, c] = components[k] · (x_c − mean)
-  std::vector<float> centred(static_cast<size_t>(dim));
   for (int c = 0; c < kCells; ++c) {
     const float* x = grid.cell(c);
-    for (int d = 0; d < dim; ++d) centred[size_t(d)] = x[d] - mean[size_t(d)];
+    for (int d = 0; d < dim; ++d) centred[d] = x[d] - mean[size_t(d)];
     for (int k = 0; k < kAdapterChannels; ++k) {
       const float* w = components.data() + size_t(k) * size_t(dim);
       float acc = 0;
-      for (int d = 0; d < dim; ++d) acc += w[d] * centred[size_t(d)];
+      for (int d = 0; d < dim; ++d) acc += w[d] * centred[d];
       out[size_t(k) * kCells + size_t(c)] = acc;
     }
     out[size_t(kAdapterChannels) * kCells + size_t(c)] = grid_mask[size_t(c)];

@@ -21,6 +21,9 @@ struct ChannelMap {
   // adapter input (33, 32, 32), channel-major: channel k < 32 is component k of each cell's descriptor,
   // channel 32 the grid mask (coverage in [0, 1]).
   void adapter_input(const DescriptorGrid& grid, const std::vector<float>& grid_mask, float* out) const;
+  // The same with caller-provided scratch of `dim` floats: no allocation (the runtime's control cycle).
+  void adapter_input(const DescriptorGrid& grid, const std::vector<float>& grid_mask, float* out,
+                     float* scratch) const;
 };
 
 // Fits on the rows of `descriptors` (n, D) — descriptor cells gathered from training frames. Deterministic:
