@@ -1,5 +1,5 @@
 # Robot and camera interfaces, RM75 kinematics, the simulated rig, drivers and (later) the runtime.
-find_package(OpenCV 4 REQUIRED COMPONENTS core imgproc imgcodecs calib3d video aruco)
+find_package(OpenCV 4 REQUIRED COMPONENTS core imgproc imgcodecs calib3d video videoio aruco)
 file(GLOB_RECURSE WMVS_DEPLOY_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/*.cpp)
 add_library(wmvs_deploy STATIC ${WMVS_DEPLOY_SOURCES})
 target_include_directories(wmvs_deploy PUBLIC ${OpenCV_INCLUDE_DIRS})
