@@ -218,6 +218,7 @@ void RealManRobot::with_connection(Op&& op) {
     // Bounded: one reconnection round per call, so a controller that accepts and hangs up at once
     // cannot keep the caller here.
     disconnect();
+    drop_reason_ = e.what();
     throw std::runtime_error(name_ + ": connection lost again right after reconnecting (" + e.what() + ")");
   }
 }

@@ -3,17 +3,16 @@
 // object per line, each terminated by "\r\n", joint angles as integers in units of 0.001°.
 //
 //   target:  {"command":"movej_canfd","joint":[7 ints],"follow":false}   (no reply is awaited)
-//   state:   {"command":"get_current_arm_state"}
-//            -> {"state":"current_arm_state","arm_state":{"joint":[7
-//            ints],"pose":[…],"arm_err":0,"sys_err":0}}
+//   state:   {"command":"get_current_arm_state"}  ->
+//            {"state":"current_arm_state","arm_state":{"joint":[7 ints],"pose":[…],"arm_err":0,"sys_err":0}}
 //   stop:    {"command":"set_arm_stop"}  -> {"command":"set_arm_stop","arm_stop":true}
 //
 // Behaviour a caller relies on:
 // - Construction connects once (connect_timeout_s) and throws std::runtime_error naming host:port when
 //   nothing answers: an arm that is not there at start-up is a set-up error, not something to retry.
 // - read_state() never throws. Any failure gives ok = false with `error` naming host:port; q then holds
-//   the last position that was measured and dq is zero. A nonzero arm_err or sys_err gives ok = false
-//   with both codes in `error`, but q is the measured position.
+//   the last position that was measured (zeros before the first) and dq is zero. A nonzero arm_err or
+//   sys_err gives ok = false with both codes in `error`, but q is the measured position.
 // - stamp is the driver's std::chrono::steady_clock at the moment the reply line was complete (seconds
 //   since the clock's epoch), not the controller's clock: the protocol carries no timestamp.
 // - dq is a finite difference of the last two successful readings over their stamps (zero on the first
