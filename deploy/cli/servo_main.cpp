@@ -54,7 +54,8 @@ struct Args {
 };
 
 Args parse(int argc, char** argv) {
-  static const char* kKeys[] = {"model", "config", "camera", "robot", "goal-image", "goal-roi", "log", "max-cycles"};
+  static const char* kKeys[] = {"model",      "config",   "camera", "robot",
+                                "goal-image", "goal-roi", "log",    "max-cycles"};
   Args a;
   for (int i = 1; i < argc; ++i) {
     std::string s = argv[i];
@@ -74,7 +75,8 @@ Args parse(int argc, char** argv) {
 // A replayed source stamped when read, on the runtime's clock: the replay is the runtime's live camera.
 class RestampedCamera final : public Camera {
  public:
-  RestampedCamera(std::unique_ptr<Camera> inner, const Clock& clock) : inner_(std::move(inner)), clock_(clock) {}
+  RestampedCamera(std::unique_ptr<Camera> inner, const Clock& clock)
+      : inner_(std::move(inner)), clock_(clock) {}
   bool grab(Frame& out) override {
     if (!inner_->grab(out)) return false;
     out.stamp = clock_.now();
@@ -113,7 +115,8 @@ int run(const Args& a) {
 
   nlohmann::json raw = nlohmann::json::object();
   const std::string config_path = opt("config");
-  wm::ConfigReader root = config_path.empty() ? wm::ConfigReader(raw, "(defaults)") : wm::ConfigReader::from_file(config_path);
+  wm::ConfigReader root =
+      config_path.empty() ? wm::ConfigReader(raw, "(defaults)") : wm::ConfigReader::from_file(config_path);
   wm::ConfigReader servo_reader = root.child("servo", true);
   ServoConfig cfg = parse_servo_config(servo_reader);
   if (!opt("max-cycles").empty()) cfg.max_cycles = std::stoll(opt("max-cycles"));
@@ -122,7 +125,8 @@ int run(const Args& a) {
   const std::string camera_kind = opt("camera", robot_kind == "sim" ? "sim" : "");
   if (camera_kind.empty()) throw std::invalid_argument("--camera is required with --robot realman");
   if ((camera_kind == "sim") != (robot_kind == "sim"))
-    throw std::invalid_argument("the simulated camera watches the simulated arm only: use --camera sim with --robot sim");
+    throw std::invalid_argument(
+        "the simulated camera watches the simulated arm only: use --camera sim with --robot sim");
 
   wm::ConfigReader sim_reader = root.child("sim", true);
   wm::ConfigReader realman_reader = root.child("realman", true);
@@ -153,11 +157,11 @@ int run(const Args& a) {
   } else if (camera_kind.rfind("device:", 0) == 0) {
     camera = std::make_unique<VideoCaptureCamera>(std::stoi(camera_kind.substr(7)), info.camera, &clock);
   } else if (camera_kind.rfind("video:", 0) == 0) {
-    camera = std::make_unique<RestampedCamera>(std::make_unique<VideoCaptureCamera>(camera_kind.substr(6), info.camera),
-                                               clock);
+    camera = std::make_unique<RestampedCamera>(
+        std::make_unique<VideoCaptureCamera>(camera_kind.substr(6), info.camera), clock);
   } else if (camera_kind.rfind("folder:", 0) == 0) {
-    camera = std::make_unique<RestampedCamera>(std::make_unique<ImageFolderCamera>(camera_kind.substr(7), info.camera),
-                                               clock);
+    camera = std::make_unique<RestampedCamera>(
+        std::make_unique<ImageFolderCamera>(camera_kind.substr(7), info.camera), clock);
   } else {
     throw std::invalid_argument("--camera '" + camera_kind + "': sim, device:N, video:PATH or folder:DIR");
   }
@@ -181,12 +185,13 @@ int run(const Args& a) {
     loop.set_log(log);
   }
   std::signal(SIGINT, on_signal);
-  std::fprintf(stderr, "wmvs-servo: %s (%s), camera %s, robot %s\n", opt("model").c_str(), model.checksum().c_str(),
-               camera_kind.c_str(), robot_kind.c_str());
+  std::fprintf(stderr, "wmvs-servo: %s (%s), camera %s, robot %s\n", opt("model").c_str(),
+               model.checksum().c_str(), camera_kind.c_str(), robot_kind.c_str());
   const ServoOutcome out = loop.run(g_interrupt);
   if (log) std::fclose(log);
-  std::printf("stopped: %s — %s after %lld control cycles, %lld joint targets, %.2f s\n", stop_cause_name(out.cause),
-              out.reason.c_str(), (long long)out.cycles, (long long)out.targets_sent, out.t_end);
+  std::printf("stopped: %s — %s after %lld control cycles, %lld joint targets, %.2f s\n",
+              stop_cause_name(out.cause), out.reason.c_str(), (long long)out.cycles,
+              (long long)out.targets_sent, out.t_end);
   return is_safety_stop(out.cause) ? 3 : 0;
 }
 

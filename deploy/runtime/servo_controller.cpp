@@ -33,8 +33,9 @@ ServoController::ServoController(const FrozenModel& model, const GainConfig& gai
       Q_(model.q_dim()),
       A_(model.action_dim()) {
   if (Q_ != kJoints || A_ != kJoints)
-    throw std::invalid_argument("ServoController: the model has q_dim " + std::to_string(Q_) + " and action_dim " +
-                                std::to_string(A_) + ", the arm " + std::to_string(kJoints) + " joints");
+    throw std::invalid_argument("ServoController: the model has q_dim " + std::to_string(Q_) +
+                                " and action_dim " + std::to_string(A_) + ", the arm " +
+                                std::to_string(kJoints) + " joints");
   if (model.error_dim() != 4)
     throw std::invalid_argument("ServoController: the model predicts " + std::to_string(model.error_dim()) +
                                 " error components, the servo coordinate has 4");

@@ -24,8 +24,8 @@ struct GainConfig {
 GainConfig parse_gain_config(ConfigReader& reader);
 
 struct PolicyUpdate {
-  JointVector action{};  // rad/s, the policy's raw output
-  JointVector scaled{};  // rad/s, after the gain (before the motion limits)
+  JointVector action{};          // rad/s, the policy's raw output
+  JointVector scaled{};          // rad/s, after the gain (before the motion limits)
   std::array<float, 4> e_hat{};  // predicted servo error, σ units
   double d_hat = 0;              // d(ê) = RMS of ê
   double gain = 1;

@@ -19,15 +19,24 @@ double ms_since(std::chrono::steady_clock::time_point t0) {
 
 const char* stop_cause_name(StopCause c) {
   switch (c) {
-    case StopCause::kInterrupted: return "interrupted";
-    case StopCause::kObserver: return "observer";
-    case StopCause::kDuration: return "duration";
-    case StopCause::kNoFrame: return "no_frame";
-    case StopCause::kStaleFrame: return "stale_frame";
-    case StopCause::kTargetLost: return "target_lost";
-    case StopCause::kDriverFault: return "driver_fault";
-    case StopCause::kNonFinite: return "non_finite_output";
-    case StopCause::kJointLimit: return "joint_limit";
+    case StopCause::kInterrupted:
+      return "interrupted";
+    case StopCause::kObserver:
+      return "observer";
+    case StopCause::kDuration:
+      return "duration";
+    case StopCause::kNoFrame:
+      return "no_frame";
+    case StopCause::kStaleFrame:
+      return "stale_frame";
+    case StopCause::kTargetLost:
+      return "target_lost";
+    case StopCause::kDriverFault:
+      return "driver_fault";
+    case StopCause::kNonFinite:
+      return "non_finite_output";
+    case StopCause::kJointLimit:
+      return "joint_limit";
   }
   return "unknown";
 }
@@ -56,8 +65,8 @@ ServoConfig parse_servo_config(ConfigReader& r) {
   return c;
 }
 
-ServoLoop::ServoLoop(const ServoConfig& cfg, const FrozenModel& model, ServoPerception& perception, Camera& camera,
-                     Robot& robot, Clock& clock)
+ServoLoop::ServoLoop(const ServoConfig& cfg, const FrozenModel& model, ServoPerception& perception,
+                     Camera& camera, Robot& robot, Clock& clock)
     : cfg_(cfg),
       model_(model),
       perception_(perception),
@@ -71,13 +80,14 @@ ServoLoop::ServoLoop(const ServoConfig& cfg, const FrozenModel& model, ServoPerc
 void ServoLoop::write_log(const CycleRecord& r) {
   if (!log_) return;
   const PolicyUpdate& u = *r.update;
-  int n = std::snprintf(line_, sizeof line_,
-                        "{\"cycle\":%lld,\"t\":%.4f,\"frame_stamp\":%.4f,\"reliable\":%s,\"d_hat\":%.6g,"
-                        "\"gain\":%.4g,\"e_hat\":[%.5g,%.5g,%.5g,%.5g],\"ms\":{\"grab\":%.3f,\"perception\":%.3f,"
-                        "\"adapter\":%.3f,\"encoder\":%.3f,\"policy\":%.3f,\"cycle\":%.3f},\"q\":[",
-                        (long long)r.cycle, r.t, r.frame_stamp, r.reliable ? "true" : "false", u.d_hat, u.gain,
-                        u.e_hat[0], u.e_hat[1], u.e_hat[2], u.e_hat[3], r.grab_ms, r.perception_ms, u.adapter_ms,
-                        u.encoder_ms, u.policy_ms, r.cycle_ms);
+  int n =
+      std::snprintf(line_, sizeof line_,
+                    "{\"cycle\":%lld,\"t\":%.4f,\"frame_stamp\":%.4f,\"reliable\":%s,\"d_hat\":%.6g,"
+                    "\"gain\":%.4g,\"e_hat\":[%.5g,%.5g,%.5g,%.5g],\"ms\":{\"grab\":%.3f,\"perception\":%.3f,"
+                    "\"adapter\":%.3f,\"encoder\":%.3f,\"policy\":%.3f,\"cycle\":%.3f},\"q\":[",
+                    (long long)r.cycle, r.t, r.frame_stamp, r.reliable ? "true" : "false", u.d_hat, u.gain,
+                    u.e_hat[0], u.e_hat[1], u.e_hat[2], u.e_hat[3], r.grab_ms, r.perception_ms, u.adapter_ms,
+                    u.encoder_ms, u.policy_ms, r.cycle_ms);
   auto vec = [&](const JointVector& v, const char* tail) {
     for (int j = 0; j < kJoints && n < int(sizeof line_) - 32; ++j)
       n += std::snprintf(line_ + n, sizeof line_ - size_t(n), "%s%.6f", j ? "," : "", v[size_t(j)]);
@@ -119,9 +129,10 @@ bool ServoLoop::control_cycle(double now, ServoOutcome& out, const Observer& obs
   for (int j = 0; j < kJoints; ++j) {
     const double q = state.q[size_t(j)], lo = cfg_.limits.lower[size_t(j)], hi = cfg_.limits.upper[size_t(j)];
     if (q < lo - tol || q > hi + tol)
-      return stop(StopCause::kJointLimit, "joint " + std::to_string(j + 1) + " at " + std::to_string(q * kDeg) +
-                                              "°, outside the safe range [" + std::to_string(lo * kDeg) + ", " +
-                                              std::to_string(hi * kDeg) + "]°");
+      return stop(StopCause::kJointLimit, "joint " + std::to_string(j + 1) + " at " +
+                                              std::to_string(q * kDeg) + "°, outside the safe range [" +
+                                              std::to_string(lo * kDeg) + ", " + std::to_string(hi * kDeg) +
+                                              "]°");
   }
   r.q = state.q;
 
@@ -135,8 +146,8 @@ bool ServoLoop::control_cycle(double now, ServoOutcome& out, const Observer& obs
   if (r.reliable) {
     last_reliable_t_ = now;
   } else if (now - last_reliable_t_ > cfg_.safety.lost_target_s) {
-    return stop(StopCause::kTargetLost, "target lost for " + std::to_string(now - last_reliable_t_) + " s (limit " +
-                                            std::to_string(cfg_.safety.lost_target_s) + " s)");
+    return stop(StopCause::kTargetLost, "target lost for " + std::to_string(now - last_reliable_t_) +
+                                            " s (limit " + std::to_string(cfg_.safety.lost_target_s) + " s)");
   }
 
   t0 = std::chrono::steady_clock::now();
@@ -145,7 +156,8 @@ bool ServoLoop::control_cycle(double now, ServoOutcome& out, const Observer& obs
   r.update = &u;
   if (!all_finite(u.action) || !std::isfinite(u.d_hat))
     return stop(StopCause::kNonFinite, "non-finite model output (policy action or predicted error)");
-  command_ = limit_velocity(u.scaled, command_, interpolator_.position_at(now), cfg_.control_period_s, cfg_.limits);
+  command_ =
+      limit_velocity(u.scaled, command_, interpolator_.position_at(now), cfg_.control_period_s, cfg_.limits);
   interpolator_.set_command(command_, now);
   r.command = command_;
   r.cycle_ms = ms_since(t_cycle);

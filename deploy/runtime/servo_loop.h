@@ -22,8 +22,8 @@
 namespace wm::deploy {
 
 struct SafetyConfig {
-  double max_frame_age_s = 0.5;  // a frame older than this at its control cycle stops the arm
-  double lost_target_s = 3.0;    // the tracker unreliable for longer than this stops the arm
+  double max_frame_age_s = 0.5;      // a frame older than this at its control cycle stops the arm
+  double lost_target_s = 3.0;        // the tracker unreliable for longer than this stops the arm
   double limit_tolerance_deg = 0.5;  // measured joints this far outside the safe range stop the arm
 };
 
@@ -37,7 +37,8 @@ struct ServoConfig {
   SafetyConfig safety;
 };
 // {"control_period_s", "max_duration_s", "max_cycles", "gain": {...}, "limits": {...},
-//  "interpolator": {...}, "safety": {"max_frame_age_s", "lost_target_s", "limit_tolerance_deg"}}, all optional.
+//  "interpolator": {...}, "safety": {"max_frame_age_s", "lost_target_s", "limit_tolerance_deg"}}, all
+//  optional.
 ServoConfig parse_servo_config(ConfigReader& reader);
 
 enum class StopCause {

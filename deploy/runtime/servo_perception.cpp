@@ -7,11 +7,13 @@
 
 namespace wm::deploy {
 
-TrackerPerception::TrackerPerception(const FrozenModel& model, const cv::Mat& goal_rgb, const cv::Mat& goal_mask)
+TrackerPerception::TrackerPerception(const FrozenModel& model, const cv::Mat& goal_rgb,
+                                     const cv::Mat& goal_mask)
     : model_(model) {
   const ModelInfo& info = model.info();
   const nn::WorldModelConfig& m = info.world_model;
-  if (m.in_channels != kAdapterInputChannels || m.image_size != 32 || model.channel_map().dim < kAdapterChannels)
+  if (m.in_channels != kAdapterInputChannels || m.image_size != 32 ||
+      model.channel_map().dim < kAdapterChannels)
     throw std::runtime_error("the model reads " + std::to_string(m.in_channels) + "×" +
                              std::to_string(m.image_size) + "² inputs; the runtime's perception makes " +
                              std::to_string(kAdapterInputChannels) + "×32²");
@@ -20,8 +22,8 @@ TrackerPerception::TrackerPerception(const FrozenModel& model, const cv::Mat& go
   backbone_ = make_backbone(parse_backbone_config(b));
   b.finish();
   if (backbone_->identity() != info.backbone)
-    throw std::runtime_error("the backbone built here is " + backbone_->identity() + ", the model was trained on " +
-                             info.backbone + " features");
+    throw std::runtime_error("the backbone built here is " + backbone_->identity() +
+                             ", the model was trained on " + info.backbone + " features");
   if (backbone_->dim() != model.channel_map().dim)
     throw std::runtime_error("backbone descriptors have " + std::to_string(backbone_->dim()) +
                              " channels, the model's channel map " + std::to_string(model.channel_map().dim));
@@ -29,15 +31,16 @@ TrackerPerception::TrackerPerception(const FrozenModel& model, const cv::Mat& go
   const TrackerOptions options = parse_tracker_options(t);
   t.finish();
   if (goal_rgb.cols != info.camera.width || goal_rgb.rows != info.camera.height)
-    throw std::invalid_argument("goal image is " + std::to_string(goal_rgb.cols) + "×" + std::to_string(goal_rgb.rows) +
-                                ", the model was trained on " + std::to_string(info.camera.width) + "×" +
-                                std::to_string(info.camera.height) + " frames");
+    throw std::invalid_argument("goal image is " + std::to_string(goal_rgb.cols) + "×" +
+                                std::to_string(goal_rgb.rows) + ", the model was trained on " +
+                                std::to_string(info.camera.width) + "×" + std::to_string(info.camera.height) +
+                                " frames");
   tracker_ = std::make_unique<TargetTracker>(*backbone_, info.camera, options);
   tracker_->set_goal(goal_rgb, goal_mask);
   goal_input_.assign(size_t(model.input_floats()), 0.0f);
   scratch_.assign(size_t(model.channel_map().dim), 0.0f);
-  model.channel_map().adapter_input(tracker_->goal_descriptors(), tracker_->goal_grid_mask(), goal_input_.data(),
-                                    scratch_.data());
+  model.channel_map().adapter_input(tracker_->goal_descriptors(), tracker_->goal_grid_mask(),
+                                    goal_input_.data(), scratch_.data());
 }
 
 bool TrackerPerception::process(const cv::Mat& rgb, float* input) {

@@ -6,7 +6,8 @@
 
 namespace wm::deploy {
 
-GoalImage render_sim_goal(SimRig& rig, const JointVector& q_goal, const ModelInfo& info, uint64_t frame_seed) {
+GoalImage render_sim_goal(SimRig& rig, const JointVector& q_goal, const ModelInfo& info,
+                          uint64_t frame_seed) {
   rig.sim_robot().reset(q_goal);
   RenderOutput goal = rig.render_now(frame_seed);
   if (cv::countNonZero(goal.target_mask) == 0)

@@ -5,11 +5,13 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdio>
+#include <cstring>
 #include <stdexcept>
 
 #include "core/gemm.h"
 #include "core/parallel.h"
 #include "core/rng.h"
+#include "core/safetensors_format.h"
 #include "core/simd_math.h"
 
 namespace wm::nn {
@@ -28,21 +30,65 @@ constexpr int RB = 112, NRB = (T + RB - 1) / RB, kItems = Dinov2Backbone::kHeads
 
 // Reads tensors of one layout, checking each one's shape.
 struct Reader {
-  const SafetensorsFile& f;
+  const WeightSource& f;
   std::string prefix;
   const char* layout;
 
   std::vector<float> get(const std::string& key, const Shape& expected) const {
     std::string k = prefix + key;
     if (!f.has(k))
-      throw std::runtime_error(f.path + ": missing tensor '" + k + "' (DINOv2 ViT-S/14, " + layout +
+      throw std::runtime_error(f.path() + ": missing tensor '" + k + "' (DINOv2 ViT-S/14, " + layout +
                                " layout)");
-    const Tensor& t = f.get(k);
-    if (t.shape() != expected)
-      throw std::runtime_error(f.path + ": tensor '" + k + "' has shape " + t.shape().str() + ", expected " +
-                               expected.str() + " (DINOv2 ViT-S/14)");
-    return t.to_floats();
+    std::vector<int64_t> shape;
+    std::vector<float> v = f.floats(k, shape);
+    if (Shape(shape) != expected)
+      throw std::runtime_error(f.path() + ": tensor '" + k + "' has shape " + Shape(shape).str() +
+                               ", expected " + expected.str() + " (DINOv2 ViT-S/14)");
+    return v;
   }
+};
+
+// A safetensors file, each tensor read on demand and widened to float32.
+class FileWeights final : public WeightSource {
+ public:
+  explicit FileWeights(const std::string& path) : reader_(path) {}
+  const std::string& path() const override { return reader_.path(); }
+  bool has(const std::string& key) const override { return reader_.find(key) != nullptr; }
+  std::vector<float> floats(const std::string& key, std::vector<int64_t>& shape) const override {
+    const SafetensorsEntry& e = *reader_.find(key);
+    shape = e.shape;
+    const int64_t n = e.numel();
+    std::vector<float> out(static_cast<size_t>(n));
+    std::vector<uint8_t> raw(e.end - e.begin);
+    reader_.read(e, raw.data());
+    switch (e.dtype->kind) {
+      case SafetensorsKind::F32:
+        std::memcpy(out.data(), raw.data(), raw.size());
+        break;
+      case SafetensorsKind::F64:
+        for (int64_t i = 0; i < n; ++i) {
+          double d;
+          std::memcpy(&d, raw.data() + 8 * i, 8);
+          out[size_t(i)] = float(d);
+        }
+        break;
+      case SafetensorsKind::F16:
+      case SafetensorsKind::BF16:
+        for (int64_t i = 0; i < n; ++i) {
+          uint16_t h;
+          std::memcpy(&h, raw.data() + 2 * i, 2);
+          out[size_t(i)] = e.dtype->kind == SafetensorsKind::F16 ? half_to_float(h) : bf16_to_float(h);
+        }
+        break;
+      default:
+        throw std::runtime_error(reader_.path() + ": tensor '" + key + "' is " + e.dtype->name +
+                                 ", expected a floating-point dtype");
+    }
+    return out;
+  }
+
+ private:
+  SafetensorsReader reader_;
 };
 
 void append(std::vector<float>& dst, const std::vector<float>& src) {
@@ -138,12 +184,12 @@ void residual(float* x, const float* y, const float* bias, const float* ls) {
 }  // namespace
 
 Dinov2Backbone::Dinov2Backbone(const std::string& safetensors_path, Dinov2Options opts) {
-  load(load_safetensors(safetensors_path), opts);
+  load(FileWeights(safetensors_path), opts);
 }
 
-Dinov2Backbone::Dinov2Backbone(const SafetensorsFile& weights, Dinov2Options opts) { load(weights, opts); }
+Dinov2Backbone::Dinov2Backbone(const WeightSource& weights, Dinov2Options opts) { load(weights, opts); }
 
-void Dinov2Backbone::load(const SafetensorsFile& f, Dinov2Options opts) {
+void Dinov2Backbone::load(const WeightSource& f, Dinov2Options opts) {
   // Layout detection. Keys outside the chosen layout (mask_token, a classification head, the other layout's
   // names, ...) are ignored: inference never reads them. mask_token in particular is only used for masked
   // pre-training, so files without it load too.
@@ -156,7 +202,7 @@ void Dinov2Backbone::load(const SafetensorsFile& f, Dinov2Options opts) {
     prefix = "dinov2.";
   } else if (!f.has("cls_token")) {
     throw std::runtime_error(
-        f.path +
+        f.path() +
         ": not a DINOv2 checkpoint: found none of 'embeddings.cls_token' (Hugging Face), "
         "'dinov2.embeddings.cls_token' or 'cls_token' (original layout)");
   }
@@ -368,49 +414,6 @@ void Dinov2Backbone::describe(const RgbView& rgb, float* out) {
       for (int c = 0; c < D; ++c) o[c] = hr[c] * inv;
     }
   });
-}
-
-std::vector<NamedTensor> random_dinov2_weights(uint64_t seed) {
-  Rng rng(seed);
-  std::vector<NamedTensor> w;
-  auto normal = [&](const std::string& name, const Shape& shape, double mean, double std) {
-    std::vector<float> v(size_t(shape.numel()));
-    for (float& e : v) e = float(mean + std * rng.normal());
-    w.push_back({name, Tensor::from_floats(v, shape)});
-  };
-  auto uniform = [&](const std::string& name, double lo, double hi) {
-    std::vector<float> v(D);
-    for (float& e : v) e = float(rng.uniform(lo, hi));
-    w.push_back({name, Tensor::from_floats(v, {D})});
-  };
-  normal("embeddings.cls_token", {1, 1, D}, 0, 1);
-  normal("embeddings.mask_token", {1, D}, 0, 0.02);
-  normal("embeddings.position_embeddings", {1, SRC * SRC + 1, D}, 0, 0.5);
-  normal("embeddings.patch_embeddings.projection.weight", {D, 3, PATCH, PATCH}, 0, 0.02);
-  normal("embeddings.patch_embeddings.projection.bias", {D}, 0, 0.02);
-  for (int i = 0; i < Dinov2Backbone::kDepth; ++i) {
-    std::string p = "encoder.layer." + std::to_string(i) + ".";
-    normal(p + "norm1.weight", {D}, 1, 0.1);
-    normal(p + "norm1.bias", {D}, 0, 0.1);
-    for (const char* n : {"query", "key", "value"}) {
-      bool qk = n[0] != 'v';
-      normal(p + "attention.attention." + n + ".weight", {D, D}, 0, qk ? 0.05 : 0.02);
-      normal(p + "attention.attention." + n + ".bias", {D}, 0, 0.02);
-    }
-    normal(p + "attention.output.dense.weight", {D, D}, 0, 0.02);
-    normal(p + "attention.output.dense.bias", {D}, 0, 0.02);
-    uniform(p + "layer_scale1.lambda1", 0.1, 1.0);
-    normal(p + "norm2.weight", {D}, 1, 0.1);
-    normal(p + "norm2.bias", {D}, 0, 0.1);
-    normal(p + "mlp.fc1.weight", {MLP, D}, 0, 0.05);
-    normal(p + "mlp.fc1.bias", {MLP}, 0, 0.02);
-    normal(p + "mlp.fc2.weight", {D, MLP}, 0, 0.02);
-    normal(p + "mlp.fc2.bias", {D}, 0, 0.02);
-    uniform(p + "layer_scale2.lambda1", 0.1, 1.0);
-  }
-  normal("layernorm.weight", {D}, 1, 0.1);
-  normal("layernorm.bias", {D}, 0, 0.1);
-  return w;
 }
 
 }  // namespace wm::nn

@@ -32,6 +32,17 @@ struct Dinov2Options {
   PosEmbedInterpolation interpolation = PosEmbedInterpolation::kOriginal;
 };
 
+// Named weights by key with their stored shapes, as float32: a safetensors file read without Tensors (so the
+// runtime links no tape), or tensors already in memory (nn/backbone/dinov2_tensors.cpp, for tests).
+class WeightSource {
+ public:
+  virtual ~WeightSource() = default;
+  virtual const std::string& path() const = 0;
+  virtual bool has(const std::string& key) const = 0;
+  // Only called for keys that exist; `shape` receives the stored shape.
+  virtual std::vector<float> floats(const std::string& key, std::vector<int64_t>& shape) const = 0;
+};
+
 class Dinov2Backbone : public Backbone {
  public:
   static constexpr int kDim = 384, kDepth = 12, kHeads = 6, kHeadDim = 64, kMlp = 1536;
@@ -44,6 +55,7 @@ class Dinov2Backbone : public Backbone {
   // load. A missing or mis-shaped tensor throws std::runtime_error naming the file, the key and the shapes.
   explicit Dinov2Backbone(const std::string& safetensors_path, Dinov2Options opts = {});
   explicit Dinov2Backbone(const SafetensorsFile& weights, Dinov2Options opts = {});
+  explicit Dinov2Backbone(const WeightSource& weights, Dinov2Options opts = {});
 
   int dim() const override { return kDim; }
   // "dinov2_vits14(pos=original) weights-fnv1a64:<16 hex>", the digest taken over the loaded fp32 weights
@@ -60,7 +72,7 @@ class Dinov2Backbone : public Backbone {
     std::vector<float> norm1_w, norm1_b, qkv_w, qkv_b, proj_w, proj_b, ls1;  // qkv_w (1152,384): q, k, v rows
     std::vector<float> norm2_w, norm2_b, fc1_w, fc1_b, fc2_w, fc2_b, ls2;
   };
-  void load(const SafetensorsFile& f, Dinov2Options opts);
+  void load(const WeightSource& f, Dinov2Options opts);
 
   std::vector<float> patch_w_, patch_b_;  // patch_w_ (384, 588): the conv kernel, (c, ky, kx) per row
   std::vector<float> cls_, pos_;          // pos_ (1025, 384), already resampled
