@@ -9,8 +9,9 @@ if(WMVS_BUILD_TESTS)
     target_link_libraries(${name} PRIVATE wmvs_train wmvs_data wmvs_deploy wmvs_nn wmvs_core GTest::gtest_main
                                           GTest::gmock)
     # Tests may run the command-line tool as a user would.
-    add_dependencies(${name} wmvs)
-    target_compile_definitions(${name} PRIVATE WMVS_SOURCE_DIR="${PROJECT_SOURCE_DIR}" WMVS_CLI="$<TARGET_FILE:wmvs>")
+    add_dependencies(${name} wmvs wmvs-servo)
+    target_compile_definitions(${name} PRIVATE WMVS_SOURCE_DIR="${PROJECT_SOURCE_DIR}" WMVS_CLI="$<TARGET_FILE:wmvs>"
+                                               WMVS_SERVO="$<TARGET_FILE:wmvs-servo>")
     gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60)
   endforeach()
 endif()
