@@ -38,13 +38,17 @@ class Binder {
       return nullptr;
     }
     taken_.insert(name);
-    if (it->second.second != shape)
+    if (it->second.second != shape) {  // nullptr: nothing may read a mis-shaped tensor; finish() reports it
       problems_.push_back("tensor '" + name + "' has shape " + shape_str(it->second.second) + ", expected " +
                           shape_str(shape));
+      return nullptr;
+    }
     return it->second.first;
   }
   FrozenLinear linear(const std::string& name, int64_t in, int64_t out) {
-    return {take(name + ".weight", {out, in}), take(name + ".bias", {out}), in, out};
+    const float* w = take(name + ".weight", {out, in});
+    const float* b = take(name + ".bias", {out});
+    return w && b ? FrozenLinear(w, true, b, in, out) : FrozenLinear();
   }
   FrozenNorm norm(const std::string& name, int64_t dim) {
     return {take(name + ".weight", {dim}), take(name + ".bias", {dim})};
@@ -171,7 +175,9 @@ FrozenModel::FrozenModel(const std::string& path) {
 
   // Adapter.
   const std::string a = "world_model.adapter.";
-  anchor_proj_ = bind.take(a + "anchor_proj", {m.in_channels * m.pool * m.pool, D});
+  const int64_t n_anchor = m.in_channels * m.pool * m.pool;
+  if (const float* anchor = bind.take(a + "anchor_proj", {n_anchor, D}))
+    anchor_proj_ = FrozenLinear(anchor, false, nullptr, n_anchor, D);
   int64_t c = m.in_channels, s = m.image_size;
   adapter_floats_ = c * s * s;
   for (size_t i = 0; i < m.adapter_widths.size(); ++i) {
@@ -251,9 +257,7 @@ void FrozenModel::adapt(const float* input, float* v, InferenceWorkspace& ws) co
   const int64_t D = m.latent;
   // Anchor: fixed projection of the pooled input. pooled (C·p²) · anchor_proj (C·p², D)
   inf::adaptive_avg_pool(input, m.in_channels, m.image_size, m.pool, ws.pooled.data());
-  const int64_t n_anchor = m.in_channels * m.pool * m.pool;
-  gemm::sgemm(1, D, n_anchor, 1.0f, ws.pooled.data(), n_anchor, 1, anchor_proj_, D, 1, 0.0f, ws.anchor.data(),
-              D, 1);
+  anchor_proj_.forward(ws.pooled.data(), 1, ws.anchor.data());
   // Residual: depthwise → pointwise → GroupNorm+GELU per stage, ping-ponging between two buffers.
   const float* x = input;
   int64_t s = m.image_size;
@@ -266,7 +270,7 @@ void FrozenModel::adapt(const float* input, float* v, InferenceWorkspace& ws) co
                          ws.pong.data());
     x = ws.pong.data();
   }
-  inf::linear(x, 1, adapter_proj_.in, adapter_proj_.w, adapter_proj_.b, D, v);
+  adapter_proj_.forward(x, 1, v);
   inf::add_inplace(v, ws.anchor.data(), D);
   inf::layer_norm(v, 1, D, adapter_norm_.w, adapter_norm_.b, kNormEps, v);
 }
@@ -281,15 +285,15 @@ void FrozenModel::run_stack(const FrozenStack& stack, float* x, int64_t L, int64
     const int64_t r0 = last ? keep : 0, rows = last ? 1 : L;
     float* xr = x + r0 * D;
     inf::layer_norm(x, L, D, b.norm1.w, b.norm1.b, kNormEps, ws.h.data());
-    inf::linear(ws.h.data(), L, D, b.qkv.w, b.qkv.b, 3 * D, ws.qkv.data());
+    b.qkv.forward(ws.h.data(), L, ws.qkv.data());
     inf::self_attention(ws.qkv.data(), L, D, stack.heads, stack.causal, r0, r0 + rows, ws.attn.data(),
                         ws.scores.data());
-    inf::linear(ws.attn.data(), rows, D, b.out.w, b.out.b, D, ws.h.data());
+    b.out.forward(ws.attn.data(), rows, ws.h.data());
     inf::add_inplace(xr, ws.h.data(), rows * D);
     inf::layer_norm(xr, rows, D, b.norm2.w, b.norm2.b, kNormEps, ws.h.data());
-    inf::linear(ws.h.data(), rows, D, b.ff1.w, b.ff1.b, b.ff1.out, ws.ff.data());
-    inf::gelu_inplace(ws.ff.data(), rows * b.ff1.out);
-    inf::linear(ws.ff.data(), rows, b.ff1.out, b.ff2.w, b.ff2.b, D, ws.h.data());
+    b.ff1.forward(ws.h.data(), rows, ws.ff.data());
+    inf::gelu_inplace(ws.ff.data(), rows * b.ff1.out());
+    b.ff2.forward(ws.ff.data(), rows, ws.h.data());
     inf::add_inplace(xr, ws.h.data(), rows * D);
   }
 }
@@ -300,8 +304,8 @@ void FrozenModel::run_mlp(const std::vector<FrozenLinear>& layers, const float* 
   for (size_t i = 0; i < layers.size(); ++i) {
     const bool last = i + 1 == layers.size();
     float* y = last ? out : (i % 2 == 0 ? ws.mlp_a.data() : ws.mlp_b.data());
-    inf::linear(x, 1, layers[i].in, layers[i].w, layers[i].b, layers[i].out, y);
-    if (!last) inf::gelu_inplace(y, layers[i].out);
+    layers[i].forward(x, 1, y);
+    if (!last) inf::gelu_inplace(y, layers[i].out());
     x = y;
   }
 }
@@ -309,7 +313,7 @@ void FrozenModel::run_mlp(const std::vector<FrozenLinear>& layers, const float* 
 void FrozenModel::encode_tokens(int64_t L, float* z, InferenceWorkspace& ws) const {
   const int64_t D = latent();
   // tokens (L, token_in) -> x (L, D) + pos[0:L]
-  inf::linear(ws.tokens.data(), L, tok_.in, tok_.w, tok_.b, D, ws.x.data());
+  tok_.forward(ws.tokens.data(), L, ws.x.data());
   inf::add_inplace(ws.x.data(), enc_pos_, L * D);
   run_stack(enc_stack_, ws.x.data(), L, L - 1, ws);
   inf::layer_norm(ws.x.data() + (L - 1) * D, 1, D, enc_norm_.w, enc_norm_.b, kNormEps, z);
@@ -371,17 +375,17 @@ void FrozenModel::act(const float* z, const float* z_g, const float* q_hist, flo
   // tokens (3 + H, D): p_z(z), p_g(z_g), p_e(z − z_g), p_q(norm(q)) per history step
   float* diff = ws.mlp_in.data();
   for (int64_t i = 0; i < D; ++i) diff[i] = z[i] - z_g[i];
-  inf::linear(z, 1, D, p_z_.w, p_z_.b, D, x);
-  inf::linear(z_g, 1, D, p_g_.w, p_g_.b, D, x + D);
-  inf::linear(diff, 1, D, p_e_.w, p_e_.b, D, x + 2 * D);
+  p_z_.forward(z, 1, x);
+  p_g_.forward(z_g, 1, x + D);
+  p_e_.forward(diff, 1, x + 2 * D);
   float* qn = ws.tokens.data();
   for (int64_t t = 0; t < H; ++t)
     for (int64_t j = 0; j < Q; ++j) qn[t * Q + j] = (q_hist[t * Q + j] - n.q_mean[j]) * n.q_scale[j];
-  inf::linear(qn, H, Q, p_q_.w, p_q_.b, D, x + 3 * D);
+  p_q_.forward(qn, H, x + 3 * D);
   inf::add_inplace(x, pol_pos_, L * D);
   run_stack(pol_stack_, x, L, 0, ws);
   inf::layer_norm(x, 1, D, pol_norm_.w, pol_norm_.b, kNormEps, ws.h.data());
-  inf::linear(ws.h.data(), 1, D, head_.w, head_.b, p.action_dim, action);
+  head_.forward(ws.h.data(), 1, action);
   for (int64_t j = 0; j < p.action_dim; ++j) action[j] /= n.action_scale[j];  // back to rad/s
 }
 

@@ -9,11 +9,13 @@
 
 #include "deploy/perception/channel_map.h"
 #include "deploy/runtime/model_file.h"
+#include "nn/inference/packed_linear.h"
 
 namespace wm::deploy {
 
-struct FrozenLinear {
-  const float* w = nullptr;  // (out, in)
+using FrozenLinear = nn::inference::PackedLinear;  // weights repacked at load for 1–14-row products
+struct FrozenConv {
+  const float* w = nullptr;  // (out, in/groups, k, k)
   const float* b = nullptr;  // (out)
   int64_t in = 0, out = 0;
 };
@@ -99,8 +101,8 @@ class FrozenModel {
   ChannelMap channel_map_;
   std::vector<float> arena_;  // every weight, 64-byte aligned slices
   // adapter
-  const float* anchor_proj_ = nullptr;  // (C·pool², D)
-  std::vector<FrozenLinear> dw_, pw_;   // dw: (C,1,3,3) as w, C as in/out
+  FrozenLinear anchor_proj_;         // (C·pool², D), applied as x · A
+  std::vector<FrozenConv> dw_, pw_;  // dw: (C,1,3,3)
   std::vector<FrozenNorm> gn_;
   FrozenLinear adapter_proj_;
   FrozenNorm adapter_norm_;

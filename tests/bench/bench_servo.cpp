@@ -1,0 +1,146 @@
+// The runtime's control-cycle latency at paper sizes, split into the backbone/perception part (descriptors of
+// the 640×480 frame, causal tracking against the goal, channel map) and the model part (adapter on the new
+// frame, temporal encoder over the 11-keyframe ring buffer, error head, policy): what one ServoLoop control
+// cycle computes, minus the camera. The model part is the work of the "deploy" entry of
+// ../shared/anchors/torch_wmvs.py (random paper-size weights; nothing learns).
+#include <cstdio>
+#include <filesystem>
+
+#include "bench_common.h"
+#include "deploy/perception/perception_config.h"
+#include "deploy/runtime/servo_controller.h"
+#include "deploy/runtime/servo_perception.h"
+#include "deploy/runtime/sim_goal.h"
+#include "train/export.h"
+
+using namespace wm;
+using namespace wm::deploy;
+
+int main(int argc, char** argv) {
+  int warmup = 20, iters = 200, frames = 40, threads = 2;
+  for (int i = 1; i < argc; ++i) {
+    std::string a = argv[i];
+    if (a == "--help" || a == "-h") {
+      std::printf(
+          "usage: bench_servo [--iters 200] [--frames 40] [--threads 2]\n"
+          "Times the runtime's control cycle at paper sizes: the model part (adapter on the new frame,\n"
+          "encoder over the ring buffer of 11 keyframes, error head, policy; ServoController::update) over\n"
+          "--iters cycles, and the perception part (oriented-gradient backbone on the 640x480 frame, causal\n"
+          "tracking, channel map; TrackerPerception::process) over --frames simulated frames of an arm\n"
+          "moving toward its goal (rendered beforehand, not timed). Prints a Markdown table and a JSON "
+          "line.\n"
+          "Compare the model part against ../shared/anchors/run_torch_anchor.sh --skip encoder stage1 "
+          "stage2.\n");
+      return 0;
+    }
+    if (i + 1 >= argc) {
+      std::fprintf(stderr, "bench_servo: %s needs a value\n", a.c_str());
+      return 2;
+    }
+    const int v = std::atoi(argv[++i]);
+    if (a == "--iters")
+      iters = v;
+    else if (a == "--frames")
+      frames = v;
+    else if (a == "--threads")
+      threads = v;
+    else {
+      std::fprintf(stderr, "bench_servo: unknown option %s\n", a.c_str());
+      return 2;
+    }
+  }
+  omp_set_num_threads(threads);
+
+  // A paper-size model with random weights and an oriented-gradient channel map.
+  const std::string path = (std::filesystem::temp_directory_path() / "bench_servo_model.wmvs").string();
+  {
+    nn::WorldModelConfig wm_cfg;
+    nn::PolicyConfig pol_cfg;
+    nn::WorldModel wm(wm_cfg, uint64_t(1));
+    nn::Policy policy(pol_cfg, uint64_t(2));
+    BackboneConfig bc;
+    bc.orientation_weight = 0.3;  // as configs/label/default.json
+    const auto backbone = make_backbone(bc);
+    Rng rng(3);
+    ChannelMap map;
+    map.dim = backbone->dim();
+    for (int i = 0; i < map.dim; ++i) map.mean.push_back(float(0.01 * rng.normal()));
+    for (int i = 0; i < kAdapterChannels * map.dim; ++i) map.components.push_back(float(0.1 * rng.normal()));
+    map.variance.assign(size_t(kAdapterChannels), 1.0);
+    ModelInfo info;
+    info.world_model = wm_cfg;
+    info.policy = pol_cfg;
+    info.sigma = {0.2, 0.2, 0.1, 0.3};
+    info.backbone = backbone->identity();
+    info.perception = {{"backbone", {{"type", "oriented_gradients"}, {"orientation_weight", 0.3}}},
+                       {"tracker", nlohmann::json::object()},
+                       {"segmenter", {{"type", "simulator_mask"}}}};
+    train::write_model_file(path, wm, policy, map, info);
+  }
+  const FrozenModel model(path);
+
+  // Model part.
+  ServoController controller(model, GainConfig{}, 0.2);
+  Rng rng(4);
+  std::vector<float> goal(size_t(model.input_floats())), input(goal.size());
+  for (float& v : goal) v = float(rng.normal());
+  for (float& v : input) v = float(rng.normal());
+  controller.start(goal.data());
+  JointVector q{0.1, 0.5, 0.2, 1.0, 0.9, -0.1, 0.5};
+  double t = 0, adapter = 0, encoder = 0, policy = 0;
+  int n_split = 0;
+  const bench::Timing model_t = bench::time_it(
+      [&] {
+        t += 0.2;
+        q[0] += 0.001;
+        const PolicyUpdate& u = controller.update(input.data(), q, t);
+        adapter += u.adapter_ms, encoder += u.encoder_ms, policy += u.policy_ms, ++n_split;
+      },
+      warmup, iters);
+
+  // Perception part on frames of the simulated rig.
+  SimRigConfig rig_cfg;
+  rig_cfg.scene.cam_position = {1.0, 0.0, 0.5};  // configs/collect/default.json and configs/deploy/sim.json
+  const JointVector q_goal{-0.0832, 0.564, 0.1587, 1.0457, 0.9372, -0.0634, 0.5498};
+  const JointVector q_start{0.12, 0.66, 0.0, 0.9, 1.1, 0.1, 0.8};
+  SimRig rig(rig_cfg, q_goal);
+  const GoalImage g = render_sim_goal(rig, q_goal, model.info(), 1);
+  std::vector<cv::Mat> rendered;
+  for (int k = 0; k < frames; ++k) {
+    JointVector qk;
+    const double s = double(k) / std::max(1, frames - 1);
+    for (int j = 0; j < kJoints; ++j)
+      qk[size_t(j)] = q_start[size_t(j)] + s * (q_goal[size_t(j)] - q_start[size_t(j)]);
+    rig.sim_robot().reset(qk);
+    rendered.push_back(rig.render_now(uint64_t(100 + k)).rgb.clone());
+  }
+  TrackerPerception perception(model, g.rgb, g.mask);
+  std::vector<double> per_frame;
+  int reliable = 0;
+  for (int k = 0; k < frames; ++k) {
+    const double t0 = bench::now_ms();
+    reliable += perception.process(rendered[size_t(k)], input.data());
+    per_frame.push_back(bench::now_ms() - t0);
+  }
+  std::vector<double> sorted(per_frame.begin() + 1, per_frame.end());  // frame 0 is the full association
+  std::sort(sorted.begin(), sorted.end());
+  const double perc_med = sorted[sorted.size() / 2], perc_max = sorted.back();
+
+  std::printf("| part | median ms | min ms | max ms |\n|---|---:|---:|---:|\n");
+  std::printf("| model: adapter + encoder + error head + policy (paper sizes) | %.3f | %.3f | %.3f |\n",
+              model_t.median_ms, model_t.min_ms, model_t.max_ms);
+  std::printf(
+      "| · adapter (mean) | %.3f | | |\n| · encoder + error head (mean) | %.3f | | |\n| · policy (mean) | "
+      "%.3f | | |\n",
+      adapter / n_split, encoder / n_split, policy / n_split);
+  std::printf("| perception: backbone + tracking + channel map (frames 2..%d) | %.2f | %.2f | %.2f |\n",
+              frames, perc_med, sorted.front(), perc_max);
+  std::printf("| perception: first frame (full association) | %.2f | | |\n", per_frame.front());
+  std::printf("| whole cycle without the camera (medians) | %.2f | | |\n", perc_med + model_t.median_ms);
+  std::printf("\nreliable estimates: %d of %d frames; threads %d\n", reliable, frames, threads);
+  std::printf(
+      "{\"model_ms\": %.4f, \"perception_ms\": %.3f, \"first_frame_ms\": %.2f, \"cycle_ms\": %.3f, "
+      "\"threads\": %d}\n",
+      model_t.median_ms, perc_med, per_frame.front(), perc_med + model_t.median_ms, threads);
+  return 0;
+}
