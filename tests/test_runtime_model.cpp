@@ -5,6 +5,7 @@
 #include <cstring>
 #include <filesystem>
 #include <fstream>
+#include <functional>
 
 #include "core/autograd.h"
 #include "core/ops/elementwise.h"
@@ -242,4 +243,61 @@ TEST(RuntimeModel, RefusesCorruptTruncatedForeignAndMismatchedFilesSayingWhy) {
   EXPECT_THROW(train::write_model_file(fx.path, fx.wm, fx.policy, empty, fx.info), std::invalid_argument);
   std::ifstream in(fx.path, std::ios::binary);
   EXPECT_EQ(std::string(std::istreambuf_iterator<char>(in), {}), before);
+}
+
+// PyTorch reads the exported file (its own reader, no help from this project) into the reference model of
+// ../shared/anchors and computes the same deployment step as the runtime.
+TEST(RuntimeModel, PyTorchReadsTheFileAndComputesTheSameDeployStep) {
+  const std::string ref = std::string(WMVS_SOURCE_DIR) + "/../shared/anchors/torch_wmvs.py";
+  if (!fs::exists(ref))
+    GTEST_SKIP() << "reference model " << ref << " is missing (it lives outside the repository)";
+  if (std::system("/usr/bin/python3 -c 'import torch' >/dev/null 2>&1") != 0)
+    GTEST_SKIP() << "python3-torch is not installed for /usr/bin/python3";
+  // Paper sizes (the reference classes are hard-wired to them), no input normalization (the reference has
+  // none).
+  nn::WorldModel wm(nn::WorldModelConfig{}, uint64_t(7));
+  nn::Policy policy(nn::PolicyConfig{}, uint64_t(8));
+  Rng rng(9);
+  {
+    NoGradGuard ng;
+    for (nn::Module* m : {static_cast<nn::Module*>(&wm), static_cast<nn::Module*>(&policy)})
+      for (auto& nt : m->named_parameters())
+        if (nt.name.find("norm") != std::string::npos || nt.name.find("gn") != std::string::npos)
+          nt.tensor.copy_(add(mul(Tensor::randn(nt.tensor.shape(), rng), 0.3), 1.0));
+  }
+  deploy::ModelInfo info;
+  info.sigma = {1, 1, 1, 1};
+  info.backbone = "test";
+  info.perception = {{"backbone", nlohmann::json::object()}};
+  const std::string path = (dir() / "paper.wmvs").string();
+  train::write_model_file(path, wm, policy, random_map(130, rng), info);
+
+  deploy::FrozenModel model(path);
+  deploy::InferenceWorkspace ws(model);
+  const int64_t L = 11, D = 256, n = model.input_floats();
+  const Tensor frames = Tensor::randn({L + 1, 33, 32, 32}, rng), q = Tensor::randn({1, L, 7}, rng),
+               a = mul(Tensor::randn({1, L, 7}, rng), 0.05),
+               dt = add(mul(Tensor::randn({1, L, 1}, rng), 0.01), 0.2);
+  const std::vector<float> f = floats(frames);
+  std::vector<float> v(static_cast<size_t>(L * D)), vg(static_cast<size_t>(D)), z(vg.size()), zg(vg.size()),
+      e(4), act(7);
+  for (int64_t t = 0; t < L; ++t) model.adapt(f.data() + t * n, v.data() + t * D, ws);
+  model.adapt(f.data() + L * n, vg.data(), ws);
+  model.encode(v.data(), floats(q).data(), floats(a).data(), floats(dt).data(), L, z.data(), ws);
+  model.encode_goal(vg.data(), zg.data(), ws);
+  model.predict_error(z.data(), zg.data(), e.data(), ws);
+  model.act(z.data(), zg.data(), floats(q).data(), act.data(), ws);
+
+  const std::string in = (dir() / "deploy_in.safetensors").string(),
+                    out = (dir() / "deploy_out.safetensors").string();
+  save_safetensors(in, {{"frames", frames}, {"q", q}, {"a_prev", a}, {"dt", dt}});
+  const std::string cmd = std::string("cd ") + WMVS_SOURCE_DIR +
+                          "/tests/torch_reference && /usr/bin/python3 deploy_ref.py " + ref + " " + path +
+                          " " + in + " " + out;
+  ASSERT_EQ(std::system(cmd.c_str()), 0) << cmd;
+  const SafetensorsFile r = load_safetensors(out);
+  expect_close(z, r.get("z"), "z");
+  expect_close(zg, r.get("z_g"), "z_g");
+  expect_close(e, r.get("e"), "e");
+  expect_close(act, r.get("action"), "action");
 }
