@@ -7,17 +7,7 @@ set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 cd "$root"
 
-packages=(g++ cmake make libeigen3-dev nlohmann-json3-dev libgtest-dev libgmock-dev libopencv-dev
-  python3 python3-numpy python3-torch python3-h5py libhdf5-dev)
-missing=()
-for p in "${packages[@]}"; do
-  dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")
-done
-if [ ${#missing[@]} -gt 0 ]; then
-  echo "installing: ${missing[*]}"
-  apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
-fi
+"$root/scripts/install_deps.sh"
 
 jobs=$(nproc)
 if [ "${WMVS_SANITIZE:-0}" = 1 ]; then
