@@ -10,7 +10,7 @@ cd "$root"
 run=$1 collect=$2 configs=$3 eval=$4
 shift 4
 ablations=("$@")
-wmvs=build/train/wmvs
+wmvs=${WMVS_BUILD_DIR:-build}/train/wmvs
 mkdir -p "$run"
 log="$run/pipeline.log"
 

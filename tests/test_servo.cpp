@@ -14,6 +14,7 @@
 #include <fstream>
 #include <limits>
 #include <new>
+#include <thread>
 
 #include "cli_util.h"
 #include "core/autograd.h"
@@ -152,6 +153,7 @@ struct FakePerception final : ServoPerception {
   std::vector<std::vector<float>> frames;
   size_t next = 0;
   double unreliable_at = kInf, nan_at = kInf;
+  double delay_s = 0;  // a slow perception
   FakePerception(const Clock& c, int64_t n, int count) : clock(c), goal(size_t(n)) {
     Rng rng(9);
     for (float& v : goal) v = float(rng.normal());
@@ -162,6 +164,7 @@ struct FakePerception final : ServoPerception {
   }
   const float* goal_input() const override { return goal.data(); }
   bool process(const cv::Mat&, float* input) override {
+    if (delay_s > 0) std::this_thread::sleep_for(std::chrono::duration<double>(delay_s));
     const std::vector<float>& f = frames[next++ % frames.size()];
     std::copy(f.begin(), f.end(), input);
     if (clock.now() >= nan_at) input[0] = std::numeric_limits<float>::quiet_NaN();
@@ -345,6 +348,36 @@ TEST(ServoLoop, SteadyStateCycleAllocatesNothing) {
   g_counting = false;
   delete p;
   EXPECT_GE(g_allocations.load(), 1);
+}
+
+// On wall-clock time the interpolator streams from its own thread: a control cycle that spends 150 ms in
+// perception does not hold the 30 Hz targets back (on the loop's own thread, ≈ 2 targets would fit in the
+// 50 ms left of each 200 ms cycle).
+TEST(ServoLoop, InterpolatorThreadKeepsStreamingDuringSlowCycles) {
+  WallClock clock;
+  FakeCamera camera(clock);
+  FakeRobot robot(clock);
+  FrozenModel model(fixture().path);
+  FakePerception perception(clock, model.input_floats(), 3);
+  perception.delay_s = 0.15;
+  ServoConfig cfg = test_config();
+  cfg.max_duration_s = 1.5;
+  cfg.interpolator_thread = true;
+  ServoLoop loop(cfg, model, perception, camera, robot, clock);
+  std::atomic<bool> interrupt{false};
+  const ServoOutcome out = loop.run(interrupt);
+  EXPECT_EQ(out.cause, StopCause::kDuration) << out.reason;
+  EXPECT_GE(out.targets_sent, 33) << "targets in 1.5 s at up to 30 Hz";
+  EXPECT_LE(out.targets_sent, 50);  // never above 30 Hz: the run ends within a control period after 1.5 s
+  EXPECT_EQ(robot.stops, 1);
+  // A driver failure on the interpolator thread stops the arm within a control cycle.
+  FakeRobot failing(clock);
+  failing.send_fault_at = clock.now() + 0.5;
+  ServoLoop loop2(cfg, model, perception, camera, failing, clock);
+  const ServoOutcome out2 = loop2.run(interrupt);
+  EXPECT_EQ(out2.cause, StopCause::kDriverFault) << out2.reason;
+  EXPECT_LE(out2.t_end, failing.send_fault_at + cfg.control_period_s + 0.1);
+  EXPECT_EQ(failing.stops, 1);
 }
 
 TEST(ServoExecutable, LinksNoTensorTapeOptimizerTrainingOrHdf5Code) {

@@ -120,6 +120,10 @@ int run(const Args& a) {
   wm::ConfigReader servo_reader = root.child("servo", true);
   ServoConfig cfg = parse_servo_config(servo_reader);
   if (!opt("max-cycles").empty()) cfg.max_cycles = std::stoll(opt("max-cycles"));
+  // On wall-clock time targets stream from their own thread; the simulator's clock is the loop's to advance.
+  if (opt("robot", "sim") == "sim" && cfg.interpolator_thread)
+    throw std::invalid_argument("servo.interpolator_thread needs wall-clock time: not with --robot sim");
+  if (opt("robot", "sim") != "sim") cfg.interpolator_thread = true;
   const std::string robot_kind = opt("robot", "sim");
   if (robot_kind != "sim" && robot_kind != "realman") throw std::invalid_argument("--robot: sim or realman");
   const std::string camera_kind = opt("camera", robot_kind == "sim" ? "sim" : "");

@@ -4,6 +4,7 @@
 #include <chrono>
 #include <cmath>
 #include <stdexcept>
+#include <thread>
 
 namespace wm::deploy {
 
@@ -56,6 +57,7 @@ ServoConfig parse_servo_config(ConfigReader& r) {
   c.limits = parse_motion_limits(limits);
   ConfigReader interp = r.child("interpolator", true);
   c.interpolator = parse_interpolator_options(interp);
+  c.interpolator_thread = r.boolean("interpolator_thread", c.interpolator_thread);
   ConfigReader s = r.child("safety", true);
   c.safety.max_frame_age_s = s.number_in("max_frame_age_s", 1e-3, 1e3, c.safety.max_frame_age_s);
   c.safety.lost_target_s = s.number_in("lost_target_s", 0.0, 1e3, c.safety.lost_target_s);
@@ -119,6 +121,7 @@ bool ServoLoop::control_cycle(double now, ServoOutcome& out, const Observer& obs
                                             std::to_string(cfg_.safety.max_frame_age_s) + " s)");
   RobotState state;
   try {
+    std::lock_guard<std::mutex> lock(robot_mutex_);
     state = robot_.read_state();
   } catch (const std::exception& e) {
     return stop(StopCause::kDriverFault, std::string("driver fault: ") + e.what());
@@ -167,6 +170,19 @@ bool ServoLoop::control_cycle(double now, ServoOutcome& out, const Observer& obs
   return true;
 }
 
+bool ServoLoop::tick(double now, JointVector& target, int64_t& sent, std::string& error) {
+  if (!interpolator_.tick(now, target)) return true;
+  try {
+    std::lock_guard<std::mutex> lock(robot_mutex_);
+    robot_.send_joint_targets(target);
+    ++sent;
+  } catch (const std::exception& e) {
+    error = e.what();
+    return false;
+  }
+  return true;
+}
+
 ServoOutcome ServoLoop::run(const std::atomic<bool>& interrupt, const Observer& observer) {
   ServoOutcome out;
   const double t0 = clock_.now();
@@ -190,9 +206,36 @@ ServoOutcome ServoLoop::run(const std::atomic<bool>& interrupt, const Observer& 
   }
   double next_control = t0, next_tick = t0 + cfg_.interpolator.min_period_s;
   JointVector target{};
+  std::string tick_error;
+  std::atomic<bool> ticker_stop{false}, ticker_failed{false};
+  std::thread ticker;
+  if (running && cfg_.interpolator_thread) {
+    ticker = std::thread([&] {
+      JointVector t{};
+      int64_t sent = 0;
+      double next = clock_.now() + cfg_.interpolator.min_period_s;
+      while (!ticker_stop.load()) {
+        clock_.sleep_until(next);
+        const double now = clock_.now();
+        const int64_t before = sent;
+        if (!tick(now, t, sent, tick_error)) {
+          ticker_failed.store(true);
+          break;
+        }
+        // The next target is due a full period after this one was sent (the interpolator refuses earlier
+        // ones); when this wake came too early, retry shortly.
+        next = now + (sent > before ? cfg_.interpolator.min_period_s : 1e-3);
+      }
+      out.targets_sent = sent;  // read after join()
+    });
+  }
   while (running) {
     if (interrupt.load()) {
       out.cause = StopCause::kInterrupted, out.reason = "interrupted";
+      break;
+    }
+    if (ticker_failed.load()) {
+      out.cause = StopCause::kDriverFault, out.reason = "driver fault: " + tick_error;
       break;
     }
     double now = clock_.now();
@@ -206,20 +249,23 @@ ServoOutcome ServoLoop::run(const std::atomic<bool>& interrupt, const Observer& 
       // Late cycles are not made up: the next one comes a full period after this one.
       next_control = std::max(next_control + cfg_.control_period_s, now + 0.5 * cfg_.control_period_s);
     }
+    if (cfg_.interpolator_thread) {
+      clock_.sleep_until(next_control);
+      continue;
+    }
     now = clock_.now();
     if (now >= next_tick) {
-      if (interpolator_.tick(now, target)) {
-        try {
-          robot_.send_joint_targets(target);
-          ++out.targets_sent;
-        } catch (const std::exception& e) {
-          out.cause = StopCause::kDriverFault, out.reason = std::string("driver fault: ") + e.what();
-          break;
-        }
+      if (!tick(now, target, out.targets_sent, out.reason)) {
+        out.cause = StopCause::kDriverFault, out.reason = "driver fault: " + out.reason;
+        break;
       }
       next_tick = now + cfg_.interpolator.min_period_s;
     }
     clock_.sleep_until(std::min(next_control, next_tick));
+  }
+  if (ticker.joinable()) {
+    ticker_stop.store(true);
+    ticker.join();
   }
   interpolator_.stop();
   robot_.stop();

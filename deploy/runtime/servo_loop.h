@@ -8,6 +8,7 @@
 #include <atomic>
 #include <cstdio>
 #include <functional>
+#include <mutex>
 #include <string>
 
 #include "core/config.h"
@@ -35,6 +36,9 @@ struct ServoConfig {
   MotionLimits limits;
   InterpolatorOptions interpolator;
   SafetyConfig safety;
+  // Stream targets from a thread of their own, so a slow control cycle (perception takes tens of ms) does not
+  // delay them. Wall-clock time only: the simulated clock is advanced by the loop itself.
+  bool interpolator_thread = false;
 };
 // {"control_period_s", "max_duration_s", "max_cycles", "gain": {...}, "limits": {...},
 //  "interpolator": {...}, "safety": {"max_frame_age_s", "lost_target_s", "limit_tolerance_deg"}}, all
@@ -89,6 +93,8 @@ class ServoLoop {
   // One policy update; false with `out` filled when it must stop.
   bool control_cycle(double now, ServoOutcome& out, const Observer& observer);
   void write_log(const CycleRecord& r);
+  // Sends the interpolator's next target if one is due; false with `error` set when the driver fails.
+  bool tick(double now, JointVector& target, int64_t& sent, std::string& error);
 
   ServoConfig cfg_;
   const FrozenModel& model_;
@@ -99,6 +105,7 @@ class ServoLoop {
   ServoController controller_;
   JointInterpolator interpolator_;
   std::FILE* log_ = nullptr;
+  std::mutex robot_mutex_;  // the control cycle reads the state while the interpolator thread sends
   Frame frame_;
   std::vector<float> input_;
   JointVector command_{};
