@@ -1,5 +1,7 @@
 #include "deploy/runtime/frozen_model.h"
 
+#include <omp.h>
+
 #include <algorithm>
 #include <cstring>
 #include <map>
@@ -21,7 +23,10 @@ constexpr float kNormEps = 1e-5f;
 
 std::string shape_str(const std::vector<int64_t>& s) {
   std::string out = "(";
-  for (size_t i = 0; i < s.size(); ++i) out += (i ? "," : "") + std::to_string(s[i]);
+  for (size_t i = 0; i < s.size(); ++i) {
+    if (i) out += ',';
+    out += std::to_string(s[i]);
+  }
   return out + ")";
 }
 
@@ -278,22 +283,33 @@ void FrozenModel::adapt(const float* input, float* v, InferenceWorkspace& ws) co
 void FrozenModel::run_stack(const FrozenStack& stack, float* x, int64_t L, int64_t keep,
                             InferenceWorkspace& ws) const {
   const int64_t D = latent();
+  // One thread team for the whole stack: the five products of each layer share out their weight panels
+  // without a fork/join each (≈ 80 per cycle otherwise); the small row-wise steps run on one thread between
+  // the barriers.
+#pragma omp parallel if (omp_get_max_threads() > 1 && !omp_in_parallel())
   for (size_t i = 0; i < stack.blocks.size(); ++i) {
     const FrozenBlock& b = stack.blocks[i];
     const bool last = i + 1 == stack.blocks.size();
     // The last layer computes only row `keep`: every other row's output is discarded.
     const int64_t r0 = last ? keep : 0, rows = last ? 1 : L;
     float* xr = x + r0 * D;
+#pragma omp single
     inf::layer_norm(x, L, D, b.norm1.w, b.norm1.b, kNormEps, ws.h.data());
-    b.qkv.forward(ws.h.data(), L, ws.qkv.data());
+    b.qkv.forward_team(ws.h.data(), L, ws.qkv.data());
+#pragma omp single
     inf::self_attention(ws.qkv.data(), L, D, stack.heads, stack.causal, r0, r0 + rows, ws.attn.data(),
                         ws.scores.data());
-    b.out.forward(ws.attn.data(), rows, ws.h.data());
-    inf::add_inplace(xr, ws.h.data(), rows * D);
-    inf::layer_norm(xr, rows, D, b.norm2.w, b.norm2.b, kNormEps, ws.h.data());
-    b.ff1.forward(ws.h.data(), rows, ws.ff.data());
+    b.out.forward_team(ws.attn.data(), rows, ws.h.data());
+#pragma omp single
+    {
+      inf::add_inplace(xr, ws.h.data(), rows * D);
+      inf::layer_norm(xr, rows, D, b.norm2.w, b.norm2.b, kNormEps, ws.h.data());
+    }
+    b.ff1.forward_team(ws.h.data(), rows, ws.ff.data());
+#pragma omp single
     inf::gelu_inplace(ws.ff.data(), rows * b.ff1.out());
-    b.ff2.forward(ws.ff.data(), rows, ws.h.data());
+    b.ff2.forward_team(ws.ff.data(), rows, ws.h.data());
+#pragma omp single
     inf::add_inplace(xr, ws.h.data(), rows * D);
   }
 }

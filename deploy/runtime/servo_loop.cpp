@@ -154,7 +154,8 @@ bool ServoLoop::control_cycle(double now, ServoOutcome& out, const Observer& obs
   }
 
   t0 = std::chrono::steady_clock::now();
-  const PolicyUpdate& u = controller_.update(input_.data(), state.q, frame_.stamp);
+  // The keyframe interval and the joint displacement are timed on the loop clock, where q was read.
+  const PolicyUpdate& u = controller_.update(input_.data(), state.q, now);
   r.model_ms = ms_since(t0);
   r.update = &u;
   if (!all_finite(u.action) || !std::isfinite(u.d_hat))

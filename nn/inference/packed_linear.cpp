@@ -94,4 +94,13 @@ void PackedLinear::forward(const float* x, int64_t M, int64_t ldx, float* y, int
   }
 }
 
+void PackedLinear::forward_team(const float* x, int64_t M, float* y) const {
+  const int64_t panels = (N_ + P - 1) / P;
+#pragma omp for schedule(static)
+  for (int64_t p = 0; p < panels; ++p) {
+    const int nr = int(std::min<int64_t>(P, N_ - p * P));
+    panel_rows(x, M, K_, panels_.data() + p * K_ * P, bias_.data() + p * P, K_, y + p * P, N_, nr);
+  }
+}
+
 }  // namespace wm::nn::inference

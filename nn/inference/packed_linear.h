@@ -19,6 +19,10 @@ class PackedLinear {
   // y (M,N) = x (M,K) · Wᵀ + b, rows `ldx` and `ldy` floats apart. Threads over panels when large enough.
   void forward(const float* x, int64_t M, int64_t ldx, float* y, int64_t ldy) const;
   void forward(const float* x, int64_t M, float* y) const { forward(x, M, K_, y, N_); }
+  // The same product shared by the calling thread team: every thread of the enclosing parallel region must
+  // call it (an orphaned `omp for` over the panels, with its barrier at the end). Outside a parallel region
+  // it runs on the calling thread.
+  void forward_team(const float* x, int64_t M, float* y) const;
   int64_t in() const { return K_; }
   int64_t out() const { return N_; }
   bool empty() const { return N_ == 0; }
