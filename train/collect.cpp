@@ -9,6 +9,7 @@
 #include "core/config.h"
 #include "core/rng.h"
 #include "deploy/tag_detector.h"
+#include "train/endpoint_sampling.h"
 
 namespace wm::train {
 
@@ -16,20 +17,6 @@ using deploy::JointVector;
 using deploy::kJoints;
 
 namespace {
-
-JointVector joints_from(ConfigReader& r, const std::string& key, const JointVector& fallback) {
-  std::vector<double> v = r.numbers(key, kJoints, std::vector<double>(fallback.begin(), fallback.end()));
-  JointVector q;
-  for (int i = 0; i < kJoints; ++i) q[i] = v[i];
-  return q;
-}
-
-uint64_t mix(uint64_t a, uint64_t b) {
-  uint64_t z = a * 0x9e3779b97f4a7c15ULL + b + 0x632be59bd9b4e019ULL;
-  z = (z ^ (z >> 30)) * 0xbf58476d1ce4e5b9ULL;
-  z = (z ^ (z >> 27)) * 0x94d049bb133111ebULL;
-  return z ^ (z >> 31);
-}
 
 double min_jerk(double x) {
   x = std::clamp(x, 0.0, 1.0);
@@ -139,14 +126,8 @@ CollectConfig load_collect_config(const std::string& path) {
   c.settle = r.number_in("settle", 0, 60, c.settle);
   c.jpeg_quality = int(r.integer_in("jpeg_quality", 10, 100, c.jpeg_quality));
   ConfigReader ws = r.child("workspace");
-  c.nominal_q = joints_from(ws, "nominal_q", c.nominal_q);
-  c.half_range = joints_from(ws, "half_range", c.half_range);
-  for (int i = 0; i < kJoints; ++i)
-    if (c.half_range[i] < 0) ws.fail("half_range", "half-widths must be non-negative");
-  c.limit_margin = ws.number_in("limit_margin", 0, 1, c.limit_margin);
-  deploy::JointLimits lim = deploy::rm75_limits();
-  if (!deploy::within_limits(c.nominal_q, lim, c.limit_margin))
-    ws.fail("nominal_q", "lies outside the RM75 joint limits (less the margin)");
+  const Workspace w = parse_workspace(ws, Workspace{c.nominal_q, c.half_range, c.limit_margin});
+  c.nominal_q = w.nominal_q, c.half_range = w.half_range, c.limit_margin = w.limit_margin;
   c.min_corner_rmse = ws.number_in("min_corner_rmse", 0, 1000, c.min_corner_rmse);
   c.max_attempts = int(ws.integer_in("max_attempts", 1, 100000, c.max_attempts));
   ws.finish();
@@ -171,26 +152,23 @@ CollectConfig load_collect_config(const std::string& path) {
 }
 
 data::TrajectoryRecord collect_trajectory(const CollectConfig& cfg, deploy::SimRig& rig, int64_t index) {
-  Rng rng(mix(cfg.seed, uint64_t(index)));
+  Rng rng(mix_seed(cfg.seed, uint64_t(index)));
   const deploy::JointLimits lim = deploy::rm75_limits();
   const deploy::Intrinsics K = cfg.rig.scene.intrinsics;
   deploy::TagDetector detector(K, cfg.rig.scene.tag_size);  // screening only: never a model input
 
   // 1. Endpoints inside the safe region with the whole tag detected at both, far enough apart.
+  const Workspace ws{cfg.nominal_q, cfg.half_range, cfg.limit_margin};
   JointVector qa{}, qb{};
   bool found = false;
   for (int attempt = 0; attempt < cfg.max_attempts && !found; ++attempt) {
-    for (int i = 0; i < kJoints; ++i) {
-      qa[i] = cfg.nominal_q[i] + rng.uniform(-1, 1) * cfg.half_range[i];
-      qb[i] = cfg.nominal_q[i] + rng.uniform(-1, 1) * cfg.half_range[i];
-    }
-    if (!deploy::within_limits(qa, lim, cfg.limit_margin) ||
-        !deploy::within_limits(qb, lim, cfg.limit_margin))
-      continue;
+    const auto pair = draw_endpoint_pair(rng, ws);
+    qa = pair.first, qb = pair.second;
+    if (!pair_within_limits(pair, ws)) continue;
     uint64_t sa = rng.next_u64(), sb = rng.next_u64();
-    auto da = detector.detect(rig.renderer().render(rig.scene_at(qa, 0), sa).rgb);
+    auto da = detect_tag_at(rig, detector, qa, sa);
     if (!da) continue;
-    auto db = detector.detect(rig.renderer().render(rig.scene_at(qb, 0), sb).rgb);
+    auto db = detect_tag_at(rig, detector, qb, sb);
     if (!db) continue;
     found = corner_rmse(*da, *db) >= cfg.min_corner_rmse;
   }

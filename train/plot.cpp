@@ -78,6 +78,7 @@ void write_line_plot(const std::string& path, const std::vector<Series>& series,
       if (s.x.size() < 60) cv::circle(img, p, 2, color, cv::FILLED, cv::LINE_AA);
       prev = p, have = true;
     }
+    if (s.name.empty()) continue;  // unnamed series (e.g. one curve per trial) get no legend entry
     const int ly = top + 18 + 18 * int(k);
     cv::line(img, {left + w - 310, ly - 4}, {left + w - 285, ly - 4}, color, 2, cv::LINE_AA);
     cv::putText(img, s.name, {left + w - 278, ly}, font, 0.42, cv::Scalar(0, 0, 0), 1, cv::LINE_AA);

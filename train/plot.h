@@ -16,7 +16,8 @@ struct PlotOptions {
   int width = 900, height = 540;
 };
 
-// Writes the plot atomically (temporary file, then rename). Non-finite points are skipped.
+// Writes the plot atomically (temporary file, then rename). Non-finite points are skipped; series with an
+// empty name get no legend entry.
 void write_line_plot(const std::string& path, const std::vector<Series>& series, const PlotOptions& options);
 
 // The training curves of a run directory's metrics.jsonl: per-epoch training loss and validation

@@ -1,5 +1,5 @@
 // wmvs: the project's command-line tool. Subcommands: collect, data info, data import, label, label eval,
-// train, eval, eval-table.
+// train, eval, eval-table, export, trials, trials-table.
 #include <atomic>
 #include <chrono>
 #include <csignal>
@@ -7,6 +7,7 @@
 #include <cstring>
 #include <filesystem>
 #include <fstream>
+#include <iterator>
 #include <map>
 #include <string>
 #include <vector>
@@ -24,6 +25,7 @@
 #include "train/stage1.h"
 #include "train/stage2.h"
 #include "train/stage2_eval.h"
+#include "train/trials.h"
 
 namespace {
 
@@ -57,6 +59,11 @@ const char* kUsage =
     "  export --stage1 <weights> --stage2 <weights> --features <features>.h5 --out model.wmvs\n"
     "      Freeze the world model, the policy and the feature file's perception settings into the\n"
     "      one file the runtime (wmvs-servo) reads.\n"
+    "  trials --config configs/eval/<name>.json --model model.wmvs [--out DIR] [--method NAME]\n"
+    "      Closed-loop trials of the runtime on the simulated rig with the external AprilTag\n"
+    "      evaluator and stopping supervisor (SPEC §8): Table II report, logs and figures.\n"
+    "  trials-table --out table.md <run>/report.json...\n"
+    "      Several trials runs (one per method) merged into one Table II.\n"
     "\n"
     "Every command takes --help.\n";
 
@@ -442,6 +449,106 @@ int cmd_export(int argc, char** argv) {
   return 0;
 }
 
+int cmd_trials(int argc, char** argv) {
+  Args a = parse(argc, argv, 2, {"sample-only"}, {"config", "model", "out", "method", "survey"});
+  if (a.help) {
+    std::printf(
+        "usage: wmvs trials --config configs/eval/<name>.json --model model.wmvs [--out DIR] [--method "
+        "NAME]\n"
+        "       wmvs trials --config configs/eval/<name>.json (--sample-only | --survey N)\n"
+        "Runs the config's N closed-loop trials (\"trials\", 30 by default) of the deployment runtime on\n"
+        "the simulated rig, as wmvs-servo drives it, from seeded start/goal pairs that are the same for\n"
+        "every model (corner RMSE, TCP translation and rotation between the endpoints inside the config's\n"
+        "\"sampler\" ranges, the tag detected at both). An external evaluator sees only AprilTag detections\n"
+        "on the frames the controller was given: E_corner, E_tag and the tag's PnP pose error per control\n"
+        "cycle; the shared stopping supervisor ends a trial when E_tag has not reached a new minimum for\n"
+        "50 updates or the corners are missing for 30 frames, and \"max_duration_s\" (simulated) caps it. A\n"
+        "safety stop of the runtime ends the trial and is recorded. The TCP error from forward kinematics\n"
+        "is recorded for evaluation only (the zero-shot / background studies, and the only error of\n"
+        "targets without a tag).\n"
+        "\n"
+        "Writes into --out (default: the config's \"out\"): report.md (Table II row for --method, default\n"
+        "\"WM-VS\", beside the paper's rows; TCP errors at the best frame; per-trial list), report.json\n"
+        "(aggregate, per-trial summaries, the config), trials/<k>.jsonl (one line per control cycle, then\n"
+        "a summary line), corner_rmse.png (Fig. 4), consistency.png (Fig. 5: d(e_hat) vs E_tag),\n"
+        "tcp_translation.png and best_frame_<k>.png (Fig. 3: initial red, desired green, detected\n"
+        "yellow). Progress goes to stderr. Ctrl-C stops the current trial, drops it, writes the partial\n"
+        "report of the completed trials and exits 130.\n"
+        "\n"
+        "One model per run; to compare methods, run each into its own --out with its --method and merge:\n"
+        "  wmvs trials --config configs/eval/default.json --model full.wmvs --method WM-VS --out "
+        "runs/eval/full\n"
+        "  wmvs trials --config configs/eval/default.json --model bc.wmvs --method BC-only --out "
+        "runs/eval/bc\n"
+        "  wmvs trials-table --out runs/eval/table2.md runs/eval/full/report.json runs/eval/bc/report.json\n"
+        "\n"
+        "  --sample-only  print the sampled pairs (no model needed) and exit\n"
+        "  --survey N     N joint-space draws: what corner RMSE / TCP translation / rotation the workspace\n"
+        "                 reaches with both tags in view, against the configured ranges (no rendering)\n");
+    return 0;
+  }
+  const std::string config = required(a, "config");
+  const wm::train::TrialsConfig cfg = wm::train::load_trials_config(config);
+  if (a.opts.count("survey")) {
+    std::printf("%s",
+                wm::train::survey_workspace(cfg.sampler, cfg.rig, std::stoll(a.opts["survey"])).c_str());
+    return 0;
+  }
+  if (a.opts.count("sample-only")) {
+    const auto t0 = std::chrono::steady_clock::now();
+    const auto pairs = wm::train::sample_trial_pairs(cfg.sampler, cfg.rig, cfg.trials);
+    std::printf(
+        "| trial | corner RMSE (px) | TCP translation (mm) | TCP rotation (deg) | draws "
+        "|\n|---|---|---|---|---|\n");
+    for (const auto& p : pairs)
+      std::printf("| %lld | %.1f | %.1f | %.1f | %lld |\n", (long long)p.index, p.corner_rmse_px,
+                  p.translation_mm, p.rotation_deg, (long long)p.attempts);
+    std::fprintf(stderr, "sampled %zu pairs in %.1f s\n", pairs.size(),
+                 std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
+    return 0;
+  }
+  const std::string model_path = required(a, "model");
+  const std::string out = a.opts.count("out") ? a.opts["out"] : cfg.out;
+  wm::train::TrialsRun run;
+  run.method = a.opts.count("method") ? a.opts["method"] : "WM-VS";
+  run.model_path = model_path;
+  run.config_path = config;
+  const wm::deploy::FrozenModel model(model_path);
+  std::signal(SIGINT, on_signal);
+  std::signal(SIGTERM, on_signal);
+  wm::Progress progress("trials", cfg.trials, "trial");
+  run = wm::train::run_trials(
+      cfg, model, run, out, g_stop,
+      [&](int64_t done, int64_t, const std::string& note) { progress.update(done, note); });
+  if (run.interrupted) {
+    std::fprintf(stderr, "\ninterrupted: partial report of %zu of %lld trials in %s\n", run.results.size(),
+                 (long long)run.planned, out.c_str());
+    return 130;
+  }
+  progress.finish(out + "/report.md");
+  std::ifstream md(out + "/report.md");
+  std::printf("%s",
+              std::string(std::istreambuf_iterator<char>(md), std::istreambuf_iterator<char>()).c_str());
+  return 0;
+}
+
+int cmd_trials_table(int argc, char** argv) {
+  Args a = parse(argc, argv, 2, {}, {"out"});
+  if (a.help) {
+    std::printf(
+        "usage: wmvs trials-table --out table.md <run>/report.json...\n"
+        "Merges `wmvs trials` runs (each one model, named by its --method) into one Table II: a row per\n"
+        "report in the order given, then the paper's rows for reference. Written atomically and printed.\n");
+    return 0;
+  }
+  const std::string out = required(a, "out");
+  if (a.positional.empty()) throw std::invalid_argument("trials-table: name at least one report.json");
+  const std::string md = wm::train::trials_table_markdown(a.positional);
+  wm::train::write_text_atomic(out, md);
+  std::printf("%s", md.c_str());
+  return 0;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -459,6 +566,8 @@ int main(int argc, char** argv) {
     if (cmd == "eval") return cmd_eval(argc, argv);
     if (cmd == "eval-table") return cmd_eval_table(argc, argv);
     if (cmd == "export") return cmd_export(argc, argv);
+    if (cmd == "trials") return cmd_trials(argc, argv);
+    if (cmd == "trials-table") return cmd_trials_table(argc, argv);
     std::fprintf(stderr, "wmvs: unknown command '%s'\n\n%s", cmd.c_str(), kUsage);
     return 2;
   } catch (const std::exception& e) {
