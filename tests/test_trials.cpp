@@ -217,6 +217,29 @@ TEST(TrialsCli, TinyRunWritesTheReportLogsAndFigures) {
   EXPECT_EQ(last["summary"]["cycles"], cycles);
   EXPECT_TRUE(last["summary"]["metrics"].is_object());
   EXPECT_GE(cycles, 5);
+  // The same trials one at a time (tiny.json runs 2 workers): identical per-cycle logs.
+  {
+    nlohmann::json c = nlohmann::json::parse(wm::testing::read_file(tiny_config()));
+    c["workers"] = 1;
+    const std::string serial = (dir() / "tiny_serial.json").string();
+    std::ofstream(serial) << c.dump();
+    const fs::path out1 = dir() / "tiny_serial";
+    text = wm::testing::run_cli(
+        "trials --config " + serial + " --model " + fixture().path + " --out " + out1.string(), &code, cap);
+    ASSERT_EQ(code, 0) << text;
+    for (const char* f : {"trials/0.jsonl", "trials/1.jsonl"}) {
+      auto cycles_of = [&](const fs::path& p) {
+        std::ifstream in(p);
+        std::string all, l;
+        while (std::getline(in, l))
+          if (l.find("\"summary\"") == std::string::npos) all += l + "\n";
+        return all;
+      };
+      const std::string a = cycles_of(out / f), b = cycles_of(out1 / f);
+      EXPECT_FALSE(a.empty());
+      EXPECT_EQ(a, b) << f << " differs between 2 workers and 1";
+    }
+  }
   // Two runs merged into one Table II.
   const std::string table = (dir() / "table.md").string();
   text = wm::testing::run_cli("trials-table --out " + table + " " + (out / "report.json").string() + " " +

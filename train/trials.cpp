@@ -1,6 +1,9 @@
 #include "train/trials.h"
 
+#include <omp.h>
+
 #include <algorithm>
+#include <atomic>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
@@ -8,8 +11,12 @@
 #include <fstream>
 #include <iterator>
 #include <limits>
+#include <mutex>
+#include <optional>
 #include <stdexcept>
+#include <thread>
 
+#include <opencv2/core.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
@@ -164,6 +171,7 @@ TrialsConfig parse_trials_config(const std::string& text, const std::string& whe
   c.description = r.string("description", "");
   c.out = r.string("out", c.out);
   c.trials = r.integer_in("trials", 1, 100000, c.trials);
+  c.workers = int(r.integer_in("workers", 1, 64, c.workers));
   c.max_duration_s = r.number_in("max_duration_s", 0.2, 3600, c.max_duration_s);
   ConfigReader sampler = r.child("sampler");
   c.sampler = parse_trial_sampler_config(sampler);
@@ -348,38 +356,66 @@ TrialsRun run_trials(const TrialsConfig& cfg, const deploy::FrozenModel& model, 
   run.planned = cfg.trials;
   run.model_checksum = model.checksum();
   const std::vector<TrialPair> pairs = sample_trial_pairs(cfg.sampler, cfg.rig, cfg.trials);
-  for (const TrialPair& pair : pairs) {
-    if (interrupt.load()) {
-      run.interrupted = true;
-      break;
+  std::vector<std::optional<TrialResult>> done(pairs.size());
+  std::atomic<size_t> next{0};
+  std::atomic<bool> interrupted{false};
+  std::mutex mutex;  // progress and the completed count
+  int64_t completed = 0;
+  auto worker = [&](bool single_thread) {
+    if (single_thread) omp_set_num_threads(1);  // this thread's OpenMP team size (an ICV per thread)
+    for (size_t k = next++; k < pairs.size(); k = next++) {
+      const TrialPair& pair = pairs[k];
+      if (interrupt.load()) {
+        interrupted = true;
+        return;
+      }
+      TrialHooks hooks;
+      hooks.keep_best_frame = pair.index < cfg.figures.best_frames;
+      TrialResult r;
+      try {
+        r = run_trial(cfg, model, pair, interrupt, hooks);
+      } catch (const std::exception& e) {
+        // One trial the rig cannot set up (e.g. a 3D target out of the goal image) does not end the run; it
+        // is listed with its reason and has no metrics.
+        r = TrialResult{};
+        r.pair = pair;
+        r.tag_mode = cfg.rig.scene.target == "board";
+        r.end = "error";
+        r.reason = e.what();
+      }
+      if (r.end == "interrupted") {
+        interrupted = true;
+        return;
+      }
+      write_text_atomic((fs::path(out_dir) / "trials" / (std::to_string(pair.index) + ".jsonl")).string(),
+                        trial_jsonl(r));
+      std::string note = "trial " + std::to_string(pair.index) + ": " + r.end;
+      if (r.metrics)
+        note += ", E0 " + fmt("%.0f", r.metrics->initial_rmse_px) + " px, best " +
+                fmt("%.1f", r.metrics->best_rmse_px) + " px" + (r.metrics->converged ? ", converged" : "") +
+                (r.metrics->retained ? ", retained" : "");
+      std::lock_guard<std::mutex> lock(mutex);
+      done[k] = std::move(r);
+      if (progress) progress(++completed, cfg.trials, note);
     }
-    TrialHooks hooks;
-    hooks.keep_best_frame = pair.index < cfg.figures.best_frames;
-    TrialResult r;
-    try {
-      r = run_trial(cfg, model, pair, interrupt, hooks);
-    } catch (const std::exception& e) {
-      // One trial the rig cannot set up (e.g. a 3D target out of the goal image) does not end the run; it is
-      // listed with its reason and has no metrics.
-      r = TrialResult{};
-      r.pair = pair;
-      r.tag_mode = cfg.rig.scene.target == "board";
-      r.end = "error";
-      r.reason = e.what();
-    }
-    if (r.end == "interrupted") {
-      run.interrupted = true;
-      break;
-    }
-    write_text_atomic((fs::path(out_dir) / "trials" / (std::to_string(pair.index) + ".jsonl")).string(),
-                      trial_jsonl(r));
-    std::string note = "trial " + std::to_string(pair.index) + ": " + r.end;
-    if (r.metrics)
-      note += ", E0 " + fmt("%.0f", r.metrics->initial_rmse_px) + " px, best " +
-              fmt("%.1f", r.metrics->best_rmse_px) + " px" + (r.metrics->converged ? ", converged" : "") +
-              (r.metrics->retained ? ", retained" : "");
-    run.results.push_back(std::move(r));
-    if (progress) progress(int64_t(run.results.size()), cfg.trials, note);
+  };
+  const int workers = int(std::min<size_t>(size_t(cfg.workers), pairs.size()));
+  if (workers <= 1) {
+    worker(false);
+  } else {
+    const int cv_threads = cv::getNumThreads();
+    cv::setNumThreads(1);  // OpenCV's own pool would oversubscribe the cores the workers already fill
+    std::vector<std::thread> pool;
+    for (int w = 0; w < workers; ++w) pool.emplace_back(worker, true);
+    for (std::thread& t : pool) t.join();
+    cv::setNumThreads(cv_threads);
+  }
+  run.interrupted = interrupted.load();
+  // The report lists the completed trials in trial order, whatever order the workers finished them in;
+  // after an interrupt, only the unbroken prefix, as a sequential run would have.
+  for (auto& r : done) {
+    if (!r) break;
+    run.results.push_back(std::move(*r));
   }
   write_trials_report(cfg, run, out_dir);
   return run;

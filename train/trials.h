@@ -34,6 +34,9 @@ struct TrialsConfig {
   std::string description;
   std::string out = "runs/eval/default";
   int64_t trials = 30;
+  // Trials run side by side, one thread each (OpenMP inside each set to 1 thread): trials are independent,
+  // so 2 workers on 2 cores halve the wall time without changing any result.
+  int workers = 1;
   TrialSamplerConfig sampler;
   StopSupervisorConfig supervisor;
   double max_duration_s = 60;  // simulated seconds per trial, so a wandering policy ends
@@ -44,7 +47,8 @@ struct TrialsConfig {
 };
 
 // Reads configs/eval/<name>.json strictly: unknown keys and impossible values are refused by name.
-// {"description", "out", "trials", "max_duration_s", "sampler": {...}, "supervisor": {"stall_updates",
+// {"description", "out", "trials", "workers", "max_duration_s", "sampler": {...}, "supervisor":
+// {"stall_updates",
 //  "missing_frames"}, "servo": {... as configs/deploy/sim.json, without max_duration_s / max_cycles},
 //  "rig": {"robot": {...}, "scene": {...}}, "figures": {"best_frames", "consistency_trial"}}
 TrialsConfig load_trials_config(const std::string& path);
