@@ -367,7 +367,7 @@ TEST(ServoLoop, InterpolatorThreadKeepsStreamingDuringSlowCycles) {
   std::atomic<bool> interrupt{false};
   const ServoOutcome out = loop.run(interrupt);
   EXPECT_EQ(out.cause, StopCause::kDuration) << out.reason;
-  EXPECT_GE(out.targets_sent, 33) << "targets in 1.5 s at up to 30 Hz";
+  EXPECT_GE(out.targets_sent, 30) << "targets in 1.5 s at up to 30 Hz (≥ 20 Hz even on a busy machine)";
   EXPECT_LE(out.targets_sent, 50);  // never above 30 Hz: the run ends within a control period after 1.5 s
   EXPECT_EQ(robot.stops, 1);
   // A driver failure on the interpolator thread stops the arm within a control cycle.

@@ -105,6 +105,8 @@ cv::Rect parse_roi(const std::string& s) {
 }
 
 int run(const Args& a) {
+  // From the start: a Ctrl-C during set-up (loading, goal association) ends the run before the arm moves.
+  std::signal(SIGINT, on_signal);
   auto opt = [&](const std::string& k, const std::string& fallback = "") {
     auto it = a.opts.find(k);
     return it == a.opts.end() ? fallback : it->second;
@@ -188,7 +190,6 @@ int run(const Args& a) {
     if (!log) throw std::runtime_error(opt("log") + ": cannot open for writing");
     loop.set_log(log);
   }
-  std::signal(SIGINT, on_signal);
   std::fprintf(stderr, "wmvs-servo: %s (%s), camera %s, robot %s\n", opt("model").c_str(),
                model.checksum().c_str(), camera_kind.c_str(), robot_kind.c_str());
   const ServoOutcome out = loop.run(g_interrupt);
