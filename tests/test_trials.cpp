@@ -12,6 +12,7 @@
 #include "core/autograd.h"
 #include "deploy/perception/perception_config.h"
 #include "deploy/runtime/frozen_model.h"
+#include "runtime_fixture.h"
 #include "train/export.h"
 #include "train/tag_errors.h"
 #include "train/trials.h"
@@ -34,53 +35,9 @@ fs::path dir() {
 
 std::string tiny_config() { return std::string(WMVS_SOURCE_DIR) + "/configs/eval/tiny.json"; }
 
-// A small random-weight model whose input is the runtime perception's (oriented-gradient channel map), as in
-// tests/test_servo.cpp: the trials only need the runtime to run, not to servo well.
-struct ModelFixture {
-  std::string path = (dir() / "model.wmvs").string();
-  ModelFixture() {
-    nn::WorldModelConfig wm_cfg;
-    nn::PolicyConfig pol_cfg;
-    wm_cfg.latent = 16, wm_cfg.layers = 2, wm_cfg.heads = 2, wm_cfg.ff = 24, wm_cfg.history = 4;
-    wm_cfg.adapter_widths = {8, 16, 16}, wm_cfg.groups = 4, wm_cfg.dynamics_hidden = 20,
-    wm_cfg.error_hidden = 12;
-    wm_cfg.normalize_proprio = true;
-    pol_cfg.latent = 16, pol_cfg.layers = 2, pol_cfg.heads = 2, pol_cfg.ff = 20, pol_cfg.history = 4;
-    pol_cfg.normalize_proprio = true;
-    nn::WorldModel wm(wm_cfg, uint64_t(1));
-    nn::Policy policy(pol_cfg, uint64_t(2));
-    Rng rng(5);
-    {
-      NoGradGuard ng;
-      std::vector<double> qm(7), qs(7), ar(7);
-      for (int j = 0; j < 7; ++j)
-        qm[size_t(j)] = 0.1 * j, qs[size_t(j)] = 0.3 + 0.05 * j, ar[size_t(j)] = 0.04;
-      wm.encoder->proprio->set(qm, qs, ar, 0.2, 0.01);
-      wm.dyn->proprio->set(qm, qs, ar, 0.2, 0.01);
-      policy.proprio->set(qm, qs, ar, 0.2, 0.01);
-    }
-    wm.eval(), policy.eval();
-    BackboneConfig bc;
-    const auto backbone = make_backbone(bc);
-    ChannelMap map;
-    map.dim = backbone->dim();
-    for (int i = 0; i < map.dim; ++i) map.mean.push_back(float(0.01 * rng.normal()));
-    for (int i = 0; i < kAdapterChannels * map.dim; ++i) map.components.push_back(float(0.1 * rng.normal()));
-    map.variance.assign(size_t(kAdapterChannels), 1.0);
-    ModelInfo info;
-    info.world_model = wm_cfg;
-    info.policy = pol_cfg;
-    info.sigma = {0.2, 0.2, 0.1, 0.3};
-    info.backbone = backbone->identity();
-    info.perception = {{"backbone", {{"type", "oriented_gradients"}}},
-                       {"tracker", nlohmann::json::object()},
-                       {"segmenter", {{"type", "simulator_mask"}}}};
-    train::write_model_file(path, wm, policy, map, info);
-  }
-};
-
-const ModelFixture& fixture() {
-  static const ModelFixture f;
+// The trials only need the runtime to run, not to servo well.
+const wm::testing::RuntimeModelFixture& fixture() {
+  static const wm::testing::RuntimeModelFixture f((dir() / "model.wmvs").string());
   return f;
 }
 
