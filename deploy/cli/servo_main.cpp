@@ -46,7 +46,10 @@ const char* kUsage =
     "  --goal-image F   the goal image (RGB file) and --goal-roi its target's box in px; with the\n"
     "                   simulator the goal comes from the config's sim.goal_q instead\n"
     "  --log F          one JSON line per control cycle: times, latency per stage, joints, d(ê)\n"
-    "  --max-cycles N   stop after N control cycles\n";
+    "  --max-cycles N   stop after N control cycles\n"
+    "\n"
+    "Exit status: 0 after a requested stop (duration, cycles, Ctrl-C), 3 after a safety stop, 1 on an\n"
+    "error (bad arguments, an unreadable or mismatched model file, a driver that cannot connect).\n";
 
 struct Args {
   std::map<std::string, std::string> opts;
