@@ -20,10 +20,8 @@
 #include "core/autograd.h"
 #include "core/ops/elementwise.h"
 #include "core/ops/shape_ops.h"
-#include "deploy/perception/perception_config.h"
 #include "deploy/runtime/servo_loop.h"
 #include "runtime_fixture.h"
-#include "train/export.h"
 
 // ------------------------------------------------------------------------------------- counting allocator
 // The replacement pairs malloc with free; GCC cannot see that pairing across the inlined call sites.

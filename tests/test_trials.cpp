@@ -10,10 +10,8 @@
 
 #include "cli_util.h"
 #include "core/autograd.h"
-#include "deploy/perception/perception_config.h"
 #include "deploy/runtime/frozen_model.h"
 #include "runtime_fixture.h"
-#include "train/export.h"
 #include "train/tag_errors.h"
 #include "train/trials.h"
 

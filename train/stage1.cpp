@@ -8,6 +8,7 @@
 #include <fstream>
 
 #include "core/autograd.h"
+#include "core/fnv1a.h"
 #include "core/rng.h"
 #include "core/safetensors.h"
 #include "train/plot.h"
@@ -53,20 +54,14 @@ Stage1Config load_stage1_config(const std::string& path) {
 }
 
 nlohmann::json dataset_fingerprint(const data::FeatureInfo& info) {
-  // FNV-1a over the channel map's float bits: equal maps give equal sums, bit for bit.
-  uint64_t h = 1469598103934665603ULL;
-  auto feed = [&](const auto& v) {
-    const auto* p = reinterpret_cast<const unsigned char*>(v.data());
-    for (size_t i = 0; i < v.size() * sizeof(v[0]); ++i) h = (h ^ p[i]) * 1099511628211ULL;
-  };
-  feed(info.channel_map.mean);
-  feed(info.channel_map.components);
-  feed(info.channel_map.variance);
-  char hex[17];
-  std::snprintf(hex, sizeof hex, "%016llx", (unsigned long long)h);
+  // Over the channel map's float bits: equal maps give equal sums, bit for bit.
+  Fnv1a64 h;
+  h.add_elements(info.channel_map.mean);
+  h.add_elements(info.channel_map.components);
+  h.add_elements(info.channel_map.variance);
   return {{"backbone", info.backbone},
           {"sigma", std::vector<double>(info.sigma.begin(), info.sigma.end())},
-          {"channel_map", std::string(hex)}};
+          {"channel_map", h.hex()}};
 }
 
 void check_dataset(const DataConfig& data, const nn::WorldModelConfig& model, const data::FeatureInfo& info,

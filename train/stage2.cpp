@@ -8,6 +8,7 @@
 #include <fstream>
 
 #include "core/autograd.h"
+#include "core/fnv1a.h"
 #include "core/safetensors.h"
 #include "train/plot.h"
 #include "train/proprio_stats.h"
@@ -94,17 +95,13 @@ void check_policy_fits_world_model(const Stage2Config& c) {
 std::string file_hash(const std::string& path) {
   std::ifstream in(path, std::ios::binary);
   if (!in) throw std::runtime_error(path + ": cannot open");
-  uint64_t h = 1469598103934665603ULL;
+  Fnv1a64 h;
   std::vector<char> buf(1 << 20);
   while (in) {
     in.read(buf.data(), std::streamsize(buf.size()));
-    const std::streamsize n = in.gcount();
-    for (std::streamsize i = 0; i < n; ++i)
-      h = (h ^ uint64_t(static_cast<unsigned char>(buf[size_t(i)]))) * 1099511628211ULL;
+    h.add(buf.data(), size_t(in.gcount()));
   }
-  char hex[17];
-  std::snprintf(hex, sizeof hex, "%016llx", (unsigned long long)h);
-  return hex;
+  return h.hex();
 }
 
 std::string world_model_weights(const Stage2Config& cfg, const Stage2RunOptions& run) {

@@ -8,7 +8,6 @@
 #include <set>
 #include <stdexcept>
 
-#include "core/gemm.h"
 #include "core/safetensors_format.h"
 #include "nn/inference/kernels.h"
 

@@ -76,33 +76,20 @@ ModelInfo parse_model_metadata(const std::map<std::string, std::string>& md, con
   return info;
 }
 
-void ModelChecksum::bytes(const void* p, uint64_t n) {
-  const auto* b = static_cast<const unsigned char*>(p);
-  uint64_t h = h_;
-  for (uint64_t i = 0; i < n; ++i) h = (h ^ uint64_t(b[i])) * 1099511628211ULL;
-  h_ = h;
-}
-
 void ModelChecksum::tensor(const std::string& name, const std::string& dtype,
                            const std::vector<int64_t>& shape, const void* data, uint64_t n) {
-  bytes(name.data(), name.size() + 1);  // with the terminating zero: names cannot run into each other
-  bytes(dtype.data(), dtype.size() + 1);
-  for (int64_t d : shape) bytes(&d, sizeof d);
-  bytes(data, n);
+  h_.add(name.data(), name.size() + 1);  // with the terminating zero: names cannot run into each other
+  h_.add(dtype.data(), dtype.size() + 1);
+  for (int64_t d : shape) h_.add(&d, sizeof d);
+  h_.add(data, n);
 }
 
 void ModelChecksum::metadata(const std::map<std::string, std::string>& md) {
   for (const auto& [k, v] : md) {
     if (k == "checksum") continue;
-    bytes(k.data(), k.size() + 1);
-    bytes(v.data(), v.size() + 1);
+    h_.add(k.data(), k.size() + 1);
+    h_.add(v.data(), v.size() + 1);
   }
-}
-
-std::string ModelChecksum::hex() const {
-  char buf[32];
-  std::snprintf(buf, sizeof buf, "fnv1a64:%016llx", (unsigned long long)h_);
-  return buf;
 }
 
 }  // namespace wm::deploy

@@ -20,6 +20,7 @@
 
 #include <nlohmann/json.hpp>
 
+#include "core/fnv1a.h"
 #include "deploy/types.h"
 #include "nn/policy.h"
 #include "nn/world_model.h"
@@ -46,18 +47,17 @@ std::map<std::string, std::string> model_metadata(const ModelInfo& info);
 // `path` and the offending entry.
 ModelInfo parse_model_metadata(const std::map<std::string, std::string>& metadata, const std::string& path);
 
-// FNV-1a (64 bit) over a model file's content in a fixed order, so the writer and the reader agree.
+// The checksum (core/fnv1a.h) over a model file's content in a fixed order, so writer and reader agree.
 class ModelChecksum {
  public:
   void tensor(const std::string& name, const std::string& dtype, const std::vector<int64_t>& shape,
               const void* data, uint64_t bytes);
   // Every metadata entry except "checksum", in key order.
   void metadata(const std::map<std::string, std::string>& metadata);
-  std::string hex() const;  // "fnv1a64:<16 hex>"
+  std::string hex() const { return "fnv1a64:" + h_.hex(); }
 
  private:
-  void bytes(const void* p, uint64_t n);
-  uint64_t h_ = 1469598103934665603ULL;
+  Fnv1a64 h_;
 };
 
 }  // namespace wm::deploy

@@ -8,6 +8,7 @@
 #include <cstring>
 #include <stdexcept>
 
+#include "core/fnv1a.h"
 #include "core/gemm.h"
 #include "core/parallel.h"
 #include "core/rng.h"
@@ -94,14 +95,6 @@ class FileWeights final : public WeightSource {
 void append(std::vector<float>& dst, const std::vector<float>& src) {
   dst.insert(dst.end(), src.begin(), src.end());
 }
-
-struct Fnv1a64 {
-  uint64_t h = 0xcbf29ce484222325ull;
-  void add(const std::vector<float>& v) {
-    const auto* p = reinterpret_cast<const unsigned char*>(v.data());
-    for (size_t i = 0, n = v.size() * sizeof(float); i < n; ++i) h = (h ^ p[i]) * 0x100000001b3ull;
-  }
-};
 
 // Bicubic convolution weights (A = -0.75) for fractional offset t, taps at -1, 0, 1, 2.
 void cubic_weights(double t, double w[4]) {
@@ -260,16 +253,14 @@ void Dinov2Backbone::load(const WeightSource& f, Dinov2Options opts) {
   // The identity digests the canonical fp32 weights (the raw, un-resampled position table included), not the
   // file bytes, so converting a checkpoint between layouts or dtypes without changing values keeps it.
   Fnv1a64 h;
-  for (const auto* v : {&patch_w_, &patch_b_, &cls_, &pos_raw, &norm_w_, &norm_b_}) h.add(*v);
+  for (const auto* v : {&patch_w_, &patch_b_, &cls_, &pos_raw, &norm_w_, &norm_b_}) h.add_elements(*v);
   for (const Block& b : blocks_)
     for (const auto* v : {&b.norm1_w, &b.norm1_b, &b.qkv_w, &b.qkv_b, &b.proj_w, &b.proj_b, &b.ls1,
                           &b.norm2_w, &b.norm2_b, &b.fc1_w, &b.fc1_b, &b.fc2_w, &b.fc2_b, &b.ls2})
-      h.add(*v);
-  char hex[17];
-  std::snprintf(hex, sizeof hex, "%016llx", static_cast<unsigned long long>(h.h));
+      h.add_elements(*v);
   bool orig = opts.interpolation == PosEmbedInterpolation::kOriginal;
-  identity_ =
-      std::string("dinov2_vits14(pos=") + (orig ? "original" : "huggingface") + ") weights-fnv1a64:" + hex;
+  identity_ = std::string("dinov2_vits14(pos=") + (orig ? "original" : "huggingface") +
+              ") weights-fnv1a64:" + h.hex();
 
   // F.interpolate maps output d to input (d + 0.5)·s − 0.5 with s = 1/scale_factor when a scale factor is
   // given (the original code's (32 + 0.1)/37), else in/out; torch forms s in double and rounds it to float.

@@ -9,16 +9,6 @@
 
 namespace wm::nn::inference {
 
-void linear(const float* x, int64_t M, int64_t K, const float* w, const float* b, int64_t N, float* y) {
-  // x (M,K), w (N,K) read transposed, y (M,N)
-  if (b) {
-    for (int64_t i = 0; i < M; ++i) std::copy(b, b + N, y + i * N);
-    gemm::sgemm(M, N, K, 1.0f, x, K, 1, w, 1, K, 1.0f, y, N, 1);
-  } else {
-    gemm::sgemm(M, N, K, 1.0f, x, K, 1, w, 1, K, 0.0f, y, N, 1);
-  }
-}
-
 void layer_norm(const float* x, int64_t M, int64_t C, const float* w, const float* b, float eps, float* y) {
   // x, y (M,C)
   for (int64_t r = 0; r < M; ++r) {

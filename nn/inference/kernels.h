@@ -7,8 +7,7 @@
 
 namespace wm::nn::inference {
 
-// y (M,N) = x (M,K) · wᵀ + b, w (N,K) row-major as nn::Linear stores it; b (N) or nullptr.
-void linear(const float* x, int64_t M, int64_t K, const float* w, const float* b, int64_t N, float* y);
+// (Linear layers: nn/inference/packed_linear.h, with their weights packed once at load.)
 
 // y (M,C) = LayerNorm(x (M,C)) · w + b (biased variance, as torch). y may equal x.
 void layer_norm(const float* x, int64_t M, int64_t C, const float* w, const float* b, float eps, float* y);

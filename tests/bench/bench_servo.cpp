@@ -98,6 +98,33 @@ int main(int argc, char** argv) {
       },
       warmup, iters);
 
+  // Measured after the model part, so its buffer does not push the model out of memory before the timing.
+  // The memory bound of the model part: reading the model's weight bytes (its file size) once, every thread
+  // summing its share of a buffer too large for the cache. Best of 30.
+  const size_t weight_floats = size_t(std::filesystem::file_size(path) / sizeof(float));
+  std::vector<float> weights_copy(weight_floats, 1.0f);
+  auto read_ms = [&](int n_threads) {
+    double best = 1e30;
+    for (int rep = 0; rep < 30; ++rep) {
+      const double t0 = bench::now_ms();
+      float total = 0;
+#pragma omp parallel for num_threads(n_threads) reduction(+ : total) schedule(static)
+      for (int64_t c = 0; c < int64_t(weight_floats / 1024); ++c) {
+        // 16 independent lanes: a vector add per 64 bytes, no reduction chain to wait on.
+        const float* w = weights_copy.data() + size_t(c) * 1024;
+        float lanes[16] = {};
+        for (int i = 0; i < 1024; i += 16)
+#pragma omp simd
+          for (int l = 0; l < 16; ++l) lanes[l] += w[i + l];
+        for (float v : lanes) total += v;
+      }
+      best = std::min(best, bench::now_ms() - t0);
+      if (total < 0) std::printf("!");  // keeps the loop
+    }
+    return best;
+  };
+  const double read_1 = read_ms(1), read_n = read_ms(threads);
+
   // Perception part on frames of the simulated rig.
   SimRigConfig rig_cfg;
   rig_cfg.scene.cam_position = {1.0, 0.0, 0.5};  // configs/collect/default.json and configs/deploy/sim.json
@@ -137,10 +164,14 @@ int main(int argc, char** argv) {
               frames, perc_med, sorted.front(), perc_max);
   std::printf("| perception: first frame (full association) | %.2f | | |\n", per_frame.front());
   std::printf("| whole cycle without the camera (medians) | %.2f | | |\n", perc_med + model_t.median_ms);
+  std::printf(
+      "| bound: reading the %.1f MB of weights once, 1 thread / %d threads (best of 30) | %.3f / %.3f | | "
+      "|\n",
+      double(weight_floats) * 4 / 1e6, threads, read_1, read_n);
   std::printf("\nreliable estimates: %d of %d frames; threads %d\n", reliable, frames, threads);
   std::printf(
       "{\"model_ms\": %.4f, \"perception_ms\": %.3f, \"first_frame_ms\": %.2f, \"cycle_ms\": %.3f, "
-      "\"threads\": %d}\n",
-      model_t.median_ms, perc_med, per_frame.front(), perc_med + model_t.median_ms, threads);
+      "\"weight_read_ms_1\": %.3f, \"weight_read_ms\": %.3f, \"threads\": %d}\n",
+      model_t.median_ms, perc_med, per_frame.front(), perc_med + model_t.median_ms, read_1, read_n, threads);
   return 0;
 }
