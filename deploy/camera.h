@@ -8,6 +8,9 @@ namespace wm::deploy {
 
 struct Frame {
   cv::Mat rgb;  // CV_8UC3, RGB order, intrinsics().width × height
+  // CV_32F camera-frame z in metres, 0 where nothing was measured. Only an RGB-D camera fills it (the
+  // ViT-VS-E2H baseline's sensor); empty for every RGB camera, so an RGB-only method cannot read it.
+  cv::Mat depth;
   double stamp = 0;
 };
 

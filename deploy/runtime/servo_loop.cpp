@@ -70,33 +70,59 @@ ServoConfig parse_servo_config(ConfigReader& r) {
 ServoLoop::ServoLoop(const ServoConfig& cfg, const FrozenModel& model, ServoPerception& perception,
                      Camera& camera, Robot& robot, Clock& clock)
     : cfg_(cfg),
-      model_(model),
-      perception_(perception),
+      owned_controller_(
+          std::make_unique<LearnedController>(model, perception, cfg.gain, cfg.control_period_s)),
+      controller_(*owned_controller_),
       camera_(camera),
       robot_(robot),
       clock_(clock),
-      controller_(model, cfg.gain, cfg.control_period_s),
-      interpolator_(cfg.limits, cfg.interpolator),
-      input_(size_t(model.input_floats()), 0.0f) {}
+      interpolator_(cfg.limits, cfg.interpolator) {}
+
+ServoLoop::ServoLoop(const ServoConfig& cfg, VisualController& controller, Camera& camera, Robot& robot,
+                     Clock& clock)
+    : cfg_(cfg),
+      controller_(controller),
+      camera_(camera),
+      robot_(robot),
+      clock_(clock),
+      interpolator_(cfg.limits, cfg.interpolator) {}
 
 void ServoLoop::write_log(const CycleRecord& r) {
   if (!log_) return;
-  const PolicyUpdate& u = *r.update;
-  int n =
-      std::snprintf(line_, sizeof line_,
-                    "{\"cycle\":%lld,\"t\":%.4f,\"frame_stamp\":%.4f,\"reliable\":%s,\"d_hat\":%.6g,"
-                    "\"gain\":%.4g,\"e_hat\":[%.5g,%.5g,%.5g,%.5g],\"ms\":{\"grab\":%.3f,\"perception\":%.3f,"
-                    "\"adapter\":%.3f,\"encoder\":%.3f,\"policy\":%.3f,\"cycle\":%.3f},\"q\":[",
-                    (long long)r.cycle, r.t, r.frame_stamp, r.reliable ? "true" : "false", u.d_hat, u.gain,
-                    u.e_hat[0], u.e_hat[1], u.e_hat[2], u.e_hat[3], r.grab_ms, r.perception_ms, u.adapter_ms,
-                    u.encoder_ms, u.policy_ms, r.cycle_ms);
+  int n = 0;
+  if (r.update) {
+    const PolicyUpdate& u = *r.update;
+    n = std::snprintf(
+        line_, sizeof line_,
+        "{\"cycle\":%lld,\"t\":%.4f,\"frame_stamp\":%.4f,\"reliable\":%s,\"d_hat\":%.6g,"
+        "\"gain\":%.4g,\"e_hat\":[%.5g,%.5g,%.5g,%.5g],\"ms\":{\"grab\":%.3f,\"perception\":%.3f,"
+        "\"adapter\":%.3f,\"encoder\":%.3f,\"policy\":%.3f,\"cycle\":%.3f},\"q\":[",
+        (long long)r.cycle, r.t, r.frame_stamp, r.reliable ? "true" : "false", u.d_hat, u.gain, u.e_hat[0],
+        u.e_hat[1], u.e_hat[2], u.e_hat[3], r.grab_ms, r.perception_ms, u.adapter_ms, u.encoder_ms,
+        u.policy_ms, r.cycle_ms);
+  } else {
+    // A baseline: its own progress signal (NaN is written as null), no model split.
+    const bool finite = std::isfinite(r.progress);
+    n = std::snprintf(line_, sizeof line_,
+                      "{\"cycle\":%lld,\"t\":%.4f,\"frame_stamp\":%.4f,\"reliable\":%s,\"method\":\"%s\","
+                      "\"progress\":%.6g%s,\"ms\":{\"grab\":%.3f,\"perception\":%.3f,\"control\":%.3f,"
+                      "\"cycle\":%.3f},\"q\":[",
+                      (long long)r.cycle, r.t, r.frame_stamp, r.reliable ? "true" : "false",
+                      controller_.name(), finite ? r.progress : 0.0,
+                      finite ? "" : ",\"progress_valid\":false", r.grab_ms, r.perception_ms, r.model_ms,
+                      r.cycle_ms);
+  }
   auto vec = [&](const JointVector& v, const char* tail) {
     for (int j = 0; j < kJoints && n < int(sizeof line_) - 32; ++j)
       n += std::snprintf(line_ + n, sizeof line_ - size_t(n), "%s%.6f", j ? "," : "", v[size_t(j)]);
     n += std::snprintf(line_ + n, sizeof line_ - size_t(n), "%s", tail);
   };
-  vec(r.q, "],\"action\":[");
-  vec(u.action, "],\"command\":[");
+  if (r.update) {
+    vec(r.q, "],\"action\":[");
+    vec(r.update->action, "],\"command\":[");
+  } else {
+    vec(r.q, "],\"command\":[");
+  }
   vec(r.command, "]}\n");
   std::fputs(line_, log_);
 }
@@ -114,6 +140,9 @@ bool ServoLoop::control_cycle(double now, ServoOutcome& out, const Observer& obs
   auto t0 = std::chrono::steady_clock::now();
   if (!camera_.grab(frame_)) return stop(StopCause::kNoFrame, "the camera delivered no frame");
   r.grab_ms = ms_since(t0);
+  if (controller_.needs_depth() && frame_.depth.empty())
+    return stop(StopCause::kNoFrame,
+                std::string(controller_.name()) + " needs a depth image and the camera delivers RGB only");
   r.frame_stamp = frame_.stamp;
   const double age = now - frame_.stamp;
   if (!(age <= cfg_.safety.max_frame_age_s))
@@ -140,28 +169,31 @@ bool ServoLoop::control_cycle(double now, ServoOutcome& out, const Observer& obs
   r.q = state.q;
 
   t0 = std::chrono::steady_clock::now();
+  const ControlUpdate* u = nullptr;
   try {
-    r.reliable = perception_.process(frame_.rgb, input_.data());
+    // The keyframe interval and the joint displacement are timed on the loop clock, where q was read.
+    u = &controller_.update(frame_, state.q, now);
   } catch (const std::exception& e) {
     return stop(StopCause::kNoFrame, std::string("perception failed: ") + e.what());
   }
-  r.perception_ms = ms_since(t0);
+  const double update_ms = ms_since(t0);
+  r.perception_ms = u->perception_ms;
+  r.model_ms = update_ms - u->perception_ms;
+  r.reliable = u->reliable;
+  r.progress = u->progress;
+  r.update = u->policy;
   if (r.reliable) {
     last_reliable_t_ = now;
   } else if (now - last_reliable_t_ > cfg_.safety.lost_target_s) {
     return stop(StopCause::kTargetLost, "target lost for " + std::to_string(now - last_reliable_t_) +
                                             " s (limit " + std::to_string(cfg_.safety.lost_target_s) + " s)");
   }
-
-  t0 = std::chrono::steady_clock::now();
-  // The keyframe interval and the joint displacement are timed on the loop clock, where q was read.
-  const PolicyUpdate& u = controller_.update(input_.data(), state.q, now);
-  r.model_ms = ms_since(t0);
-  r.update = &u;
-  if (!all_finite(u.action) || !std::isfinite(u.d_hat))
-    return stop(StopCause::kNonFinite, "non-finite model output (policy action or predicted error)");
-  command_ =
-      limit_velocity(u.scaled, command_, interpolator_.position_at(now), cfg_.control_period_s, cfg_.limits);
+  if (!all_finite(u->velocity) || (u->policy && !std::isfinite(u->policy->d_hat)))
+    return stop(StopCause::kNonFinite, u->policy
+                                           ? "non-finite model output (policy action or predicted error)"
+                                           : std::string("non-finite command from ") + controller_.name());
+  command_ = limit_velocity(u->velocity, command_, interpolator_.position_at(now), cfg_.control_period_s,
+                            cfg_.limits);
   interpolator_.set_command(command_, now);
   r.command = command_;
   r.cycle_ms = ms_since(t_cycle);
@@ -200,7 +232,7 @@ ServoOutcome ServoLoop::run(const std::atomic<bool>& interrupt, const Observer& 
     running = false;
   } else {
     interpolator_.reset(state.q, t0);
-    controller_.start(perception_.goal_input());
+    controller_.start(t0);
     command_.fill(0);
     last_reliable_t_ = t0;
     cycle_ = 0;

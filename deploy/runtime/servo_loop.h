@@ -8,6 +8,7 @@
 #include <atomic>
 #include <cstdio>
 #include <functional>
+#include <memory>
 #include <mutex>
 #include <string>
 
@@ -16,9 +17,11 @@
 #include "deploy/clock.h"
 #include "deploy/robot.h"
 #include "deploy/runtime/joint_interpolator.h"
+#include "deploy/runtime/learned_controller.h"
 #include "deploy/runtime/motion_limits.h"
 #include "deploy/runtime/servo_controller.h"
 #include "deploy/runtime/servo_perception.h"
+#include "deploy/runtime/visual_controller.h"
 
 namespace wm::deploy {
 
@@ -67,7 +70,8 @@ struct CycleRecord {
   bool reliable = false;   // the tracker's estimate
   JointVector q{};         // rad, measured
   JointVector command{};   // rad/s, after gain and limits
-  const PolicyUpdate* update = nullptr;
+  double progress = 0;     // the controller's own progress signal (ControlUpdate::progress; d(ê) for WM-VS)
+  const PolicyUpdate* update = nullptr;  // WM-VS only
   double grab_ms = 0, perception_ms = 0, model_ms = 0, cycle_ms = 0;
 };
 
@@ -80,8 +84,11 @@ struct ServoOutcome {
 
 class ServoLoop {
  public:
+  // WM-VS: a LearnedController of the model and perception, with cfg.gain.
   ServoLoop(const ServoConfig& cfg, const FrozenModel& model, ServoPerception& perception, Camera& camera,
             Robot& robot, Clock& clock);
+  // Any controller (the baselines); cfg.gain is the learned controller's and unused here.
+  ServoLoop(const ServoConfig& cfg, VisualController& controller, Camera& camera, Robot& robot, Clock& clock);
   // Optional per-cycle log, one JSON object per line (written with fprintf: no allocation per cycle).
   void set_log(std::FILE* log) { log_ = log; }
   // Runs until a stop; always ends with robot.stop(). The observer sees each control cycle's frame and
@@ -97,17 +104,15 @@ class ServoLoop {
   bool tick(double now, JointVector& target, int64_t& sent, std::string& error);
 
   ServoConfig cfg_;
-  const FrozenModel& model_;
-  ServoPerception& perception_;
+  std::unique_ptr<LearnedController> owned_controller_;
+  VisualController& controller_;
   Camera& camera_;
   Robot& robot_;
   Clock& clock_;
-  ServoController controller_;
   JointInterpolator interpolator_;
   std::FILE* log_ = nullptr;
   std::mutex robot_mutex_;  // the control cycle reads the state while the interpolator thread sends
   Frame frame_;
-  std::vector<float> input_;
   JointVector command_{};
   double last_reliable_t_ = 0;
   int64_t cycle_ = 0;

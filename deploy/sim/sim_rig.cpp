@@ -74,6 +74,10 @@ RenderOutput SimRig::render_now(uint64_t frame_seed) {
 bool SimRig::RigCamera::grab(Frame& out) {
   last = rig->render_now(seed++);
   out.rgb = last.rgb;
+  if (depth_sensor)
+    out.depth = last.depth;
+  else
+    out.depth.release();
   out.stamp = rig->clock_.now();
   return true;
 }

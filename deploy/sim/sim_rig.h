@@ -41,6 +41,9 @@ class SimRig {
   SceneState scene_at(const JointVector& q, double t) const;
   // Seed for the next frame's sensor noise; the camera advances it on every grab.
   void set_noise_seed(uint64_t seed) { camera_.seed = seed; }
+  // Makes the camera an RGB-D camera: each Frame also carries the rendered depth (the ViT-VS-E2H baseline's
+  // sensor). Off by default, so no RGB-only method can see depth.
+  void set_depth_sensor(bool on) { camera_.depth_sensor = on; }
   // Ground truth of the frame the camera delivered last (tag corners, mask, depth). Evaluation and
   // logging only: it never reaches a model input or the controller, which see Camera::grab's RGB.
   const RenderOutput& last_ground_truth() const { return camera_.last; }
@@ -49,6 +52,7 @@ class SimRig {
   struct RigCamera : Camera {
     SimRig* rig = nullptr;
     uint64_t seed = 0;
+    bool depth_sensor = false;
     RenderOutput last;
     bool grab(Frame& out) override;
     Intrinsics intrinsics() const override;
