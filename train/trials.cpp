@@ -20,6 +20,7 @@
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
+#include "deploy/runtime/learned_controller.h"
 #include "deploy/runtime/servo_perception.h"
 #include "deploy/runtime/sim_goal.h"
 #include "train/plot.h"
@@ -204,7 +205,51 @@ TrialsConfig load_trials_config(const std::string& path) {
 
 // ------------------------------------------------------------------------------------------------ a trial
 
+namespace {
+
+// The learned controller with the perception it reads through, owned together for one trial.
+class OwnedLearnedController final : public deploy::VisualController {
+ public:
+  OwnedLearnedController(const deploy::FrozenModel& model, const deploy::GoalImage& goal,
+                         const deploy::ServoConfig& servo)
+      : perception_(model, goal.rgb, goal.mask),
+        inner_(model, perception_, servo.gain, servo.control_period_s) {}
+  const char* name() const override { return inner_.name(); }
+  void start(double t) override { inner_.start(t); }
+  const deploy::ControlUpdate& update(const deploy::Frame& frame, const JointVector& q, double t) override {
+    return inner_.update(frame, q, t);
+  }
+
+ private:
+  deploy::TrackerPerception perception_;
+  deploy::LearnedController inner_;
+};
+
+}  // namespace
+
+std::string LearnedMethod::identity() const { return model_.checksum(); }
+
+TrialSetup LearnedMethod::prepare(deploy::SimRig& rig, const TrialPair& pair, const TrialsConfig& cfg) const {
+  // The goal joints only place the arm for the goal render; the controller gets the goal image and its
+  // target region, made as the model's labeler made it.
+  const deploy::GoalImage goal = deploy::render_sim_goal(rig, pair.goal, model_.info(), pair.goal_seed);
+  TrialSetup s;
+  s.goal_rgb = goal.rgb;
+  s.controller = std::make_unique<OwnedLearnedController>(model_, goal, cfg.servo);
+  return s;
+}
+
+cv::Mat render_trial_goal(deploy::SimRig& rig, const TrialPair& pair) {
+  rig.sim_robot().reset(pair.goal);
+  return rig.render_now(pair.goal_seed).rgb;
+}
+
 TrialResult run_trial(const TrialsConfig& cfg, const deploy::FrozenModel& model, const TrialPair& pair,
+                      const std::atomic<bool>& interrupt, const TrialHooks& hooks) {
+  return run_trial(cfg, LearnedMethod(model), pair, interrupt, hooks);
+}
+
+TrialResult run_trial(const TrialsConfig& cfg, const TrialMethod& method, const TrialPair& pair,
                       const std::atomic<bool>& interrupt, const TrialHooks& hooks) {
   const auto t_wall = std::chrono::steady_clock::now();
   TrialResult res;
@@ -212,14 +257,16 @@ TrialResult run_trial(const TrialsConfig& cfg, const deploy::FrozenModel& model,
   const deploy::SceneConfig& sc = cfg.rig.scene;
   res.tag_mode = sc.target == "board";
 
-  // A fresh rig per trial, so each trial is a function of its pair alone. The goal joints only place the
-  // arm for the goal render; the controller gets the goal image and its target region.
+  // A fresh rig per trial, so each trial is a function of its pair alone.
   deploy::SimRig rig(cfg.rig, pair.goal);
-  const deploy::GoalImage goal = deploy::render_sim_goal(rig, pair.goal, model.info(), pair.goal_seed);
+  deploy::ServoConfig servo = cfg.servo;
+  servo.max_duration_s = cfg.max_duration_s;
+  servo.max_cycles = 0;
+  TrialSetup setup = method.prepare(rig, pair, cfg);
   TrialEvaluator evaluator(sc.intrinsics, sc.tag_size, std::nullopt, rig.kinematics(), pair.goal,
                            cfg.supervisor);
   if (res.tag_mode) {
-    res.goal_corners = evaluator.detect(goal.rgb);
+    res.goal_corners = evaluator.detect(setup.goal_rgb);
     if (!res.goal_corners) {
       res.end = "goal_tag_not_detected";
       res.reason = "the evaluator detects no tag in the goal image";
@@ -232,11 +279,9 @@ TrialResult run_trial(const TrialsConfig& cfg, const deploy::FrozenModel& model,
 
   rig.sim_robot().reset(pair.start);
   rig.set_noise_seed(pair.start_seed);  // the first live frame is the screened start image
-  deploy::TrackerPerception perception(model, goal.rgb, goal.mask);
-  deploy::ServoConfig servo = cfg.servo;
-  servo.max_duration_s = cfg.max_duration_s;
-  servo.max_cycles = 0;
-  deploy::ServoLoop loop(servo, model, perception, rig.camera(), rig.robot(), rig.clock());
+  // An RGB-D camera only for a method that asks for depth (ViT-VS-E2H); every other one gets RGB frames.
+  rig.set_depth_sensor(setup.controller->needs_depth());
+  deploy::ServoLoop loop(servo, *setup.controller, rig.camera(), rig.robot(), rig.clock());
 
   double best = std::numeric_limits<double>::infinity();
   const deploy::ServoLoop::Observer observer = [&](const deploy::Frame& frame, const deploy::CycleRecord& r) {
@@ -246,6 +291,7 @@ TrialResult run_trial(const TrialsConfig& cfg, const deploy::FrozenModel& model,
     res.t.push_back(r.t);
     res.reliable.push_back(r.reliable ? 1 : 0);
     res.commands.push_back(r.command);
+    // Progress consistency is the learned controller's d(ê); a baseline has no learned error.
     res.series.learned_error.push_back(r.update ? r.update->d_hat : kNaN);
     // The simulator's true joints at this frame (ground truth for the TCP error only). The clock has not
     // moved since the frame was grabbed, so this read does not advance the simulated arm.
@@ -352,9 +398,15 @@ std::string trial_jsonl(const TrialResult& r) {
 TrialsRun run_trials(const TrialsConfig& cfg, const deploy::FrozenModel& model, TrialsRun run,
                      const std::string& out_dir, const std::atomic<bool>& interrupt,
                      const std::function<void(int64_t, int64_t, const std::string&)>& progress) {
+  return run_trials(cfg, LearnedMethod(model), std::move(run), out_dir, interrupt, progress);
+}
+
+TrialsRun run_trials(const TrialsConfig& cfg, const TrialMethod& method, TrialsRun run,
+                     const std::string& out_dir, const std::atomic<bool>& interrupt,
+                     const std::function<void(int64_t, int64_t, const std::string&)>& progress) {
   fs::create_directories(fs::path(out_dir) / "trials");
   run.planned = cfg.trials;
-  run.model_checksum = model.checksum();
+  run.model_checksum = method.identity();
   const std::vector<TrialPair> pairs = sample_trial_pairs(cfg.sampler, cfg.rig, cfg.trials);
   std::vector<std::optional<TrialResult>> done(pairs.size());
   std::atomic<size_t> next{0};
@@ -373,7 +425,7 @@ TrialsRun run_trials(const TrialsConfig& cfg, const deploy::FrozenModel& model, 
       hooks.keep_best_frame = pair.index < cfg.figures.best_frames;
       TrialResult r;
       try {
-        r = run_trial(cfg, model, pair, interrupt, hooks);
+        r = run_trial(cfg, method, pair, interrupt, hooks);
       } catch (const std::exception& e) {
         // One trial the rig cannot set up (e.g. a 3D target out of the goal image) does not end the run; it
         // is listed with its reason and has no metrics.

@@ -1,13 +1,15 @@
 #pragma once
 // Closed-loop trials of the runtime on the simulated rig (SPEC §8, paper §IV; `wmvs trials`). Each trial
-// runs the deployment runtime as wmvs-servo does (ServoLoop, TrackerPerception on the goal image, the rig's
-// camera, robot and SimClock) from a sampled start toward a sampled goal, with the external evaluator
+// runs the deployment runtime as wmvs-servo does (ServoLoop with the method's controller — WM-VS's
+// TrackerPerception + policy, or a baseline of SPEC §9 — the rig's camera, robot and SimClock) from a
+// sampled start toward a sampled goal, with the external evaluator
 // (train/trial_evaluator.h) inside the loop's observer: it measures the frames by AprilTag detection only
 // and can only say "stop". A trial ends when the stopping supervisor says so, at the max duration, when the
 // runtime stops itself for safety (the cause is recorded), or on Ctrl-C (the interrupted trial is dropped).
 // The report (report.md / report.json, per-trial JSON lines, PNG figures) follows Table II and Figs. 3–5.
 #include <atomic>
 #include <functional>
+#include <memory>
 #include <optional>
 #include <string>
 #include <vector>
@@ -17,6 +19,7 @@
 
 #include "deploy/runtime/frozen_model.h"
 #include "deploy/runtime/servo_loop.h"
+#include "deploy/runtime/visual_controller.h"
 #include "deploy/sim/sim_rig.h"
 #include "train/closed_loop_metrics.h"
 #include "train/stop_supervisor.h"
@@ -78,7 +81,43 @@ struct TrialHooks {
   bool keep_best_frame = true;
 };
 
-// One trial of `pair`; deterministic given (config, model, pair).
+// What one trial's controller is built from and with.
+struct TrialSetup {
+  cv::Mat goal_rgb;  // the goal image the controller was given; the evaluator measures the goal corners on it
+  std::unique_ptr<deploy::VisualController> controller;
+};
+
+// What a trials run drives: the WM-VS runtime of one model file, or a baseline (train/baseline_methods.h).
+class TrialMethod {
+ public:
+  virtual ~TrialMethod() = default;
+  // Identifies exactly what ran, for the report: the model file's checksum, a baseline's settings.
+  virtual std::string identity() const = 0;
+  // Renders the goal on `rig` (the arm is left at the goal; the trial resets it to the start afterwards) and
+  // builds the controller from the goal image. Worker threads call it concurrently: it must not mutate the
+  // method.
+  virtual TrialSetup prepare(deploy::SimRig& rig, const TrialPair& pair, const TrialsConfig& cfg) const = 0;
+};
+
+// WM-VS: the runtime of one exported model (TrackerPerception on the goal image and its target region,
+// ServoController with cfg.servo.gain).
+class LearnedMethod final : public TrialMethod {
+ public:
+  explicit LearnedMethod(const deploy::FrozenModel& model) : model_(model) {}
+  std::string identity() const override;
+  TrialSetup prepare(deploy::SimRig& rig, const TrialPair& pair, const TrialsConfig& cfg) const override;
+
+ private:
+  const deploy::FrozenModel& model_;
+};
+
+// The goal image every method gets for `pair`: the rig's camera at the goal joints, with the pair's screened
+// sensor-noise seed (identical across methods). Leaves the arm at the goal.
+cv::Mat render_trial_goal(deploy::SimRig& rig, const TrialPair& pair);
+
+// One trial of `pair`; deterministic given (config, method, pair).
+TrialResult run_trial(const TrialsConfig& cfg, const TrialMethod& method, const TrialPair& pair,
+                      const std::atomic<bool>& interrupt, const TrialHooks& hooks = {});
 TrialResult run_trial(const TrialsConfig& cfg, const deploy::FrozenModel& model, const TrialPair& pair,
                       const std::atomic<bool>& interrupt, const TrialHooks& hooks = {});
 
@@ -98,6 +137,9 @@ struct TrialsRun {
 // Samples the pairs, runs them in order, writes trials/<k>.jsonl after each and the report at the end
 // (also after an interrupt, over the completed trials). `run` names the method, model and config (its
 // results are filled in). `progress(done, total, note)` after each trial.
+TrialsRun run_trials(const TrialsConfig& cfg, const TrialMethod& method, TrialsRun run,
+                     const std::string& out_dir, const std::atomic<bool>& interrupt,
+                     const std::function<void(int64_t, int64_t, const std::string&)>& progress = {});
 TrialsRun run_trials(const TrialsConfig& cfg, const deploy::FrozenModel& model, TrialsRun run,
                      const std::string& out_dir, const std::atomic<bool>& interrupt,
                      const std::function<void(int64_t, int64_t, const std::string&)>& progress = {});
