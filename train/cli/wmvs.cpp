@@ -25,6 +25,7 @@
 #include "train/stage1.h"
 #include "train/stage2.h"
 #include "train/stage2_eval.h"
+#include "train/baseline_methods.h"
 #include "train/trials.h"
 
 namespace {
@@ -450,11 +451,14 @@ int cmd_export(int argc, char** argv) {
 }
 
 int cmd_trials(int argc, char** argv) {
-  Args a = parse(argc, argv, 2, {"sample-only"}, {"config", "model", "out", "method", "survey"});
+  Args a = parse(argc, argv, 2, {"sample-only"},
+                 {"config", "model", "baseline", "weights", "out", "method", "survey"});
   if (a.help) {
     std::printf(
         "usage: wmvs trials --config configs/eval/<name>.json --model model.wmvs [--out DIR] [--method "
         "NAME]\n"
+        "       wmvs trials --config configs/eval/<name>.json --baseline configs/baselines/<b>.json\n"
+        "                   [--weights vsnet.safetensors] [--out DIR] [--method NAME]\n"
         "       wmvs trials --config configs/eval/<name>.json (--sample-only | --survey N)\n"
         "Runs the config's N closed-loop trials (\"trials\", 30 by default) of the deployment runtime on\n"
         "the simulated rig, as wmvs-servo drives it, from seeded start/goal pairs that are the same for\n"
@@ -475,7 +479,14 @@ int cmd_trials(int argc, char** argv) {
         "yellow). Progress goes to stderr. Ctrl-C stops the current trial, drops it, writes the partial\n"
         "report of the completed trials and exits 130.\n"
         "\n"
-        "One model per run; to compare methods, run each into its own --out with its --method and merge:\n"
+        "--baseline runs one of the paper's baselines (SPEC §9) on the same pairs, loop, limits and\n"
+        "evaluator instead of a model: moment-vs (ViSP image moments of its own tag detection, plane from\n"
+        "PnP), ibvs (4-point IBVS on the tag corners), vit-vs (dense-descriptor correspondences, depth from\n"
+        "the rig's depth image: the camera becomes RGB-D for this method only), vsnet (the Siamese network\n"
+        "of `wmvs train-vsnet`; --weights overrides the config's vsnet.weights). Each maps its camera\n"
+        "velocity (or SE(3) step) to joints through the camera extrinsics and the arm's Jacobian.\n"
+        "\n"
+        "One method per run; to compare methods, run each into its own --out with its --method and merge:\n"
         "  wmvs trials --config configs/eval/default.json --model full.wmvs --method WM-VS --out "
         "runs/eval/full\n"
         "  wmvs trials --config configs/eval/default.json --model bc.wmvs --method BC-only --out "
@@ -507,18 +518,33 @@ int cmd_trials(int argc, char** argv) {
                  std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
     return 0;
   }
-  const std::string model_path = required(a, "model");
+  const bool baseline = a.opts.count("baseline") > 0;
+  if (baseline == (a.opts.count("model") > 0))
+    throw std::invalid_argument("trials: give exactly one of --model and --baseline");
+  if (a.opts.count("weights") && !baseline)
+    throw std::invalid_argument("trials: --weights goes with --baseline (a vsnet baseline)");
   const std::string out = a.opts.count("out") ? a.opts["out"] : cfg.out;
   wm::train::TrialsRun run;
-  run.method = a.opts.count("method") ? a.opts["method"] : "WM-VS";
-  run.model_path = model_path;
   run.config_path = config;
-  const wm::deploy::FrozenModel model(model_path);
+  std::unique_ptr<wm::deploy::FrozenModel> model;
+  std::unique_ptr<wm::train::TrialMethod> method;
+  if (baseline) {
+    wm::train::BaselineConfig b = wm::train::load_baseline_config(a.opts["baseline"]);
+    if (a.opts.count("weights")) b.weights = a.opts["weights"];
+    run.method = a.opts.count("method") ? a.opts["method"] : wm::train::baseline_display_name(b.method);
+    run.model_path = b.method == "vsnet" ? b.weights : a.opts["baseline"];
+    method = wm::train::make_baseline_method(b);
+  } else {
+    run.model_path = a.opts["model"];
+    run.method = a.opts.count("method") ? a.opts["method"] : "WM-VS";
+    model = std::make_unique<wm::deploy::FrozenModel>(run.model_path);
+    method = std::make_unique<wm::train::LearnedMethod>(*model);
+  }
   std::signal(SIGINT, on_signal);
   std::signal(SIGTERM, on_signal);
   wm::Progress progress("trials", cfg.trials, "trial");
   run = wm::train::run_trials(
-      cfg, model, run, out, g_stop,
+      cfg, *method, run, out, g_stop,
       [&](int64_t done, int64_t, const std::string& note) { progress.update(done, note); });
   if (run.interrupted) {
     std::fprintf(stderr, "\ninterrupted: partial report of %zu of %lld trials in %s\n", run.results.size(),
