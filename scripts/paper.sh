@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The paper-scale run (run as root): the 1000-trajectory dataset, the paper configs, the full model and all
-# three ablations, 30 closed-loop trials each, one Table II. It takes as long as it takes (days on 2 cores:
+# three ablations and the four baselines (SPEC §9), 30 closed-loop trials each, one Table II. It takes as long as it takes (days on 2 cores:
 # the paper configs train up to 5000 epochs with patience 200) and resumes where it stopped when rerun.
 # Output: runs/paper/ (WMVS_PAPER_DIR overrides).
 set -euo pipefail
@@ -10,4 +10,4 @@ cd "$root"
 cmake -S . -B build -DCMAKE_BUILD_TYPE=Release >/dev/null
 cmake --build build -j"$(nproc)" --target wmvs wmvs-servo
 "$root/scripts/pipeline.sh" "${WMVS_PAPER_DIR:-runs/paper}" configs/collect/sim1000.json configs/paper \
-  configs/eval/default.json no_future_alignment bc_only no_error_guidance
+  configs/eval/default.json no_future_alignment bc_only no_error_guidance moment_vs ibvs vit_vs vsnet

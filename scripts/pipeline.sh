@@ -3,13 +3,16 @@
 # scale): collect → label → Stage 1 → Stage 2 → evaluation on the held-out split → export → closed-loop
 # trials. Each step leaves a marker in the run folder when it finishes, so a rerun skips finished steps and
 # resumes an interrupted one (the tools' own --resume).
-#   pipeline.sh RUN_DIR COLLECT_CONFIG CONFIG_DIR EVAL_CONFIG [ABLATION ...]
+#   pipeline.sh RUN_DIR COLLECT_CONFIG CONFIG_DIR EVAL_CONFIG [METHOD ...]
+# METHOD: an ablation (no_future_alignment, no_error_guidance, bc_only) trained and exported beside the full
+# model, or a baseline of SPEC §9 (moment_vs, ibvs, vit_vs, vsnet; vsnet is trained on the run's raw
+# dataset first). Every method runs the same trials; with more than one, one Table II merges them.
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 cd "$root"
 run=$1 collect=$2 configs=$3 eval=$4
 shift 4
-ablations=("$@")
+extra_methods=("$@")
 wmvs=${WMVS_BUILD_DIR:-build}/train/wmvs
 mkdir -p "$run"
 log="$run/pipeline.log"
@@ -51,7 +54,8 @@ train_pair() {  # train_pair STAGE1_NAME STAGE2_NAME
 # The full model and each ablation: "stage2_<name>" trains on the Stage 1 world model its config names.
 train_pair stage1 stage2
 methods=("$run/stage2.wmvs=WM-VS")
-for a in "${ablations[@]}"; do
+baselines=()
+for a in "${extra_methods[@]}"; do
   case $a in
     no_future_alignment) train_pair stage1_no_future_alignment stage2_no_future_alignment
       methods+=("$run/stage2_no_future_alignment.wmvs=w/o future-error alignment") ;;
@@ -59,7 +63,14 @@ for a in "${ablations[@]}"; do
       methods+=("$run/stage2_no_error_guidance.wmvs=w/o error guidance") ;;
     bc_only) train_pair stage1 stage2_bc_only
       methods+=("$run/stage2_bc_only.wmvs=BC-only") ;;
-    *) echo "pipeline.sh: unknown ablation '$a'" >&2; exit 2 ;;
+    moment_vs) baselines+=("moment_vs=Moment-VS") ;;
+    ibvs) baselines+=("ibvs=IBVS (4 points)") ;;
+    vit_vs) baselines+=("vit_vs=ViT-VS-E2H") ;;
+    vsnet)
+      step train_vsnet "" $wmvs train-vsnet --config configs/baselines/vsnet.json --raw "$run/raw.h5" \
+        --out "$run/vsnet"
+      baselines+=("vsnet_servo=VSNet-E2H") ;;
+    *) echo "pipeline.sh: unknown method '$a'" >&2; exit 2 ;;
   esac
 done
 
@@ -68,6 +79,15 @@ for m in "${methods[@]}"; do
   model=${m%%=*} name=${m#*=}
   out="$run/trials/$(basename "$model" .wmvs)"
   step "trials_$(basename "$model" .wmvs)" "" $wmvs trials --config "$eval" --model "$model" --method "$name" --out "$out"
+  reports+=("$out/report.json")
+done
+for b in "${baselines[@]}"; do
+  config=${b%%=*} name=${b#*=}
+  weights=()
+  if [ "$config" = vsnet_servo ]; then weights=(--weights "$run/vsnet/vsnet.safetensors"); fi
+  out="$run/trials/$config"
+  step "trials_$config" "" $wmvs trials --config "$eval" --baseline "configs/baselines/$config.json" \
+    "${weights[@]}" --method "$name" --out "$out"
   reports+=("$out/report.json")
 done
 if [ ${#reports[@]} -gt 1 ]; then
