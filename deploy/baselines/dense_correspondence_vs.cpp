@@ -6,7 +6,7 @@
 #include <string>
 #include <utility>
 
-#include <Eigen/Eigenvalues>
+#include <Eigen/SVD>
 
 #include "core/gemm.h"
 
@@ -47,6 +47,9 @@ void check_options(const DenseCorrespondenceVsOptions& o) {
          std::to_string(o.max_depth));
   if (!(o.min_depth_coverage > 0 && o.min_depth_coverage <= 1))
     fail("min_depth_coverage must lie in (0, 1], got " + std::to_string(o.min_depth_coverage));
+  if (!(o.min_margin >= 0 && o.min_margin <= 2)) fail("min_margin must lie in [0, 2]");
+  if (o.margin_neighbourhood < 0 || o.margin_neighbourhood >= kGrid / 2)
+    fail("margin_neighbourhood must lie in [0, 15], got " + std::to_string(o.margin_neighbourhood));
   if (o.robust_iterations < 0) fail("robust_iterations must be ≥ 0");
   if (!(o.huber_k > 0)) fail("huber_k must be > 0");
 }
@@ -74,12 +77,21 @@ Eigen::Matrix<double, 2, 6> point_interaction_matrix(double x, double y, double 
 
 DenseCorrespondenceVs::DenseCorrespondenceVs(std::unique_ptr<nn::Backbone> backbone,
                                              const Intrinsics& intrinsics, const cv::Mat& goal_rgb,
-                                             const DenseCorrespondenceVsOptions& options)
+                                             const DenseCorrespondenceVsOptions& options,
+                                             const cv::Mat& goal_depth)
     : backbone_(std::move(backbone)), k_(intrinsics), opt_(options) {
   if (!backbone_) throw std::invalid_argument("DenseCorrespondenceVs: no backbone");
   check_options(opt_);
   check_image(goal_rgb, CV_8UC3, k_, "goal RGB image");
   describe_frame(*backbone_, goal_rgb, goal_, resize_scratch_);
+  current_.frame_width = goal_.frame_width, current_.frame_height = goal_.frame_height;  // for depth_at
+  goal_cell_has_depth_.assign(size_t(kCells), 1);
+  if (!goal_depth.empty()) {
+    check_image(goal_depth, CV_32F, k_, "goal depth image");
+    double z = 0;
+    for (int c = 0; c < kCells; ++c)
+      goal_cell_has_depth_[size_t(c)] = depth_at(goal_depth, goal_.centre(c), z);
+  }
   similarity_.resize(size_t(kCells) * size_t(kCells));
   best_goal_of_current_.resize(size_t(kCells));
   best_current_of_goal_.resize(size_t(kCells));
@@ -92,8 +104,9 @@ DenseCorrespondenceVs::DenseCorrespondenceVs(std::unique_ptr<nn::Backbone> backb
 
 DenseCorrespondenceVs::DenseCorrespondenceVs(const BackboneConfig& backbone, const Intrinsics& intrinsics,
                                              const cv::Mat& goal_rgb,
-                                             const DenseCorrespondenceVsOptions& options)
-    : DenseCorrespondenceVs(make_backbone(backbone), intrinsics, goal_rgb, options) {}
+                                             const DenseCorrespondenceVsOptions& options,
+                                             const cv::Mat& goal_depth)
+    : DenseCorrespondenceVs(make_backbone(backbone), intrinsics, goal_rgb, options, goal_depth) {}
 
 void DenseCorrespondenceVs::match_mutual_nearest() {
   // sim (1024 current, 1024 goal) = C (1024, D) · Gᵀ; the descriptors are unit vectors, so this is the
@@ -118,9 +131,18 @@ void DenseCorrespondenceVs::match_mutual_nearest() {
   for (int c = 0; c < kCells; ++c) {
     const int g = best_goal_of_current_[size_t(c)];
     if (best_current_of_goal_[size_t(g)] != c) continue;  // not mutual
+    if (!goal_cell_has_depth_[size_t(g)]) continue;
     ++counts_.mutual;
-    const float s = similarity_[size_t(c) * size_t(n) + size_t(g)];
+    const float* row = similarity_.data() + size_t(c) * size_t(n);
+    const float s = row[g];
     if (s < opt_.min_similarity) continue;
+    if (opt_.min_margin > 0) {
+      const int gy = g / kGrid, gx = g % kGrid, r = opt_.margin_neighbourhood;
+      float rival = -1.f;
+      for (int o = 0; o < kCells; ++o)
+        if (std::abs(o / kGrid - gy) > r || std::abs(o % kGrid - gx) > r) rival = std::max(rival, row[o]);
+      if (double(s - rival) < opt_.min_margin) continue;
+    }
     ++counts_.similar;
     DenseCorrespondence m;
     m.goal_cell = g;
@@ -180,14 +202,15 @@ Twist DenseCorrespondenceVs::weighted_least_squares() const {
     A.noalias() += m.weight * L.transpose() * L;
     b.noalias() += m.weight * L.transpose() * e;
   }
-  // Pseudo-inverse through the eigen-decomposition of the symmetric A, dropping directions the points do
-  // not observe (A's condition number is L's squared, so the cut is relative to the largest eigenvalue).
-  const Eigen::SelfAdjointEigenSolver<Matrix6d> eig(A);
-  const Eigen::Matrix<double, 6, 1>& values = eig.eigenvalues();
-  const double cut = 1e-12 * values.cwiseAbs().maxCoeff();
+  // Pseudo-inverse through the SVD of the symmetric A (fixed 6×6: Jacobi rotations, no allocation),
+  // dropping directions the points do not observe; A's condition number is L's squared, so the cut is
+  // relative to the largest singular value.
+  const Eigen::JacobiSVD<Matrix6d> svd(A, Eigen::ComputeFullU | Eigen::ComputeFullV);
+  const Eigen::Matrix<double, 6, 1>& values = svd.singularValues();
+  const double cut = 1e-12 * values[0];
   Twist u = Twist::Zero();
   for (int i = 0; i < 6; ++i)
-    if (values[i] > cut) u += eig.eigenvectors().col(i) * (eig.eigenvectors().col(i).dot(b) / values[i]);
+    if (values[i] > cut) u += svd.matrixV().col(i) * (svd.matrixU().col(i).dot(b) / values[i]);
   return u;
 }
 

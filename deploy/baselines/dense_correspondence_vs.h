@@ -14,6 +14,7 @@
 // plate, a real sensor's invalid returns) carry no point, and a depth window [min_depth, max_depth],
 // set to the rig's working volume, drops a wall or table behind it. Arm links inside that volume move,
 // but not rigidly with the target; the optional Huber reweighting down-weights such disagreeing points.
+#include <cstdint>
 #include <memory>
 #include <vector>
 
@@ -31,8 +32,14 @@ namespace wm::deploy {
 struct DenseCorrespondenceVsOptions {
   double gain = 0.5;            // λ of v_c = −λ L⁺ (s − s*), 1/s
   double min_similarity = 0.5;  // cosine similarity a mutual nearest neighbour needs to be kept
-  int max_correspondences = 0;  // the law uses at most this many, the most similar first (0 = all)
-  int min_correspondences = 6;  // fewer surviving correspondences: no command (ok = false)
+  // Ambiguity (not in ViT-VS, whose DINOv2 features on textured targets rarely need it): a kept match's
+  // similarity must beat the current cell's best goal cell outside the match's (2n+1)² neighbourhood by
+  // this margin. Textureless cells (a plain board, a blank wall) are all alike, so their mutual nearest
+  // neighbours are decided by sensor noise and point anywhere; a margin of a few hundredths removes them.
+  double min_margin = 0.0;
+  int margin_neighbourhood = 1;  // n: cells next to the best one are alike by construction, not rivals
+  int max_correspondences = 0;   // the law uses at most this many, the most similar first (0 = all)
+  int min_correspondences = 6;   // fewer surviving correspondences: no command (ok = false)
   // Refine each current point below a cell by a Gaussian peak through the goal descriptor's similarity
   // to the current cell's left/right and upper/lower neighbours. ViT-VS uses the patch centres as they
   // are; refining removes the half-cell quantization of s (10 px at 640×480) that limits precision.
@@ -57,8 +64,8 @@ struct DenseCorrespondence {
 
 // How many correspondences survived each stage of the last step (for logging).
 struct DenseCorrespondenceCounts {
-  int mutual = 0;      // mutual nearest neighbours
-  int similar = 0;     // … at or above min_similarity
+  int mutual = 0;      // mutual nearest neighbours (goal cells with a depth, when a goal depth was given)
+  int similar = 0;     // … at or above min_similarity and unambiguous by min_margin
   int with_depth = 0;  // … with a valid depth at the current point
   int used = 0;        // … after the max_correspondences cut
 };
@@ -72,11 +79,16 @@ Eigen::Matrix<double, 2, 6> point_interaction_matrix(double x, double y, double 
 class DenseCorrespondenceVs {
  public:
   // goal_rgb: CV_8UC3, RGB order, intrinsics.width × intrinsics.height; described once here.
+  // goal_depth (optional, CV_32F metres, same size): when given, goal cells without a valid depth (the
+  // background plate, a wall outside the working volume) are not matched either, so a target cell cannot
+  // be paired with static background seen in the goal frame.
   DenseCorrespondenceVs(std::unique_ptr<nn::Backbone> backbone, const Intrinsics& intrinsics,
-                        const cv::Mat& goal_rgb, const DenseCorrespondenceVsOptions& options = {});
+                        const cv::Mat& goal_rgb, const DenseCorrespondenceVsOptions& options = {},
+                        const cv::Mat& goal_depth = cv::Mat());
   // The backbone from make_backbone (DINOv2 when cfg names it and its weights exist).
   DenseCorrespondenceVs(const BackboneConfig& backbone, const Intrinsics& intrinsics, const cv::Mat& goal_rgb,
-                        const DenseCorrespondenceVsOptions& options = {});
+                        const DenseCorrespondenceVsOptions& options = {},
+                        const cv::Mat& goal_depth = cv::Mat());
 
   // current_rgb: CV_8UC3 RGB, current_depth: CV_32F metres (0 = no geometry), both the camera's size.
   // Throws std::invalid_argument naming the image and what is wrong with it.
@@ -92,8 +104,9 @@ class DenseCorrespondenceVs {
   const nn::Backbone& backbone() const { return *backbone_; }
 
  private:
-  void match_mutual_nearest();                                     // current_ × goal_ → candidates_
-  bool depth_at(const cv::Mat& depth, cv::Point2d px, double& z);  // median over the cell window
+  void match_mutual_nearest();  // current_ × goal_ → candidates_
+  // Median of the valid depths in the cell-sized window around px; false when too few are valid.
+  bool depth_at(const cv::Mat& depth, cv::Point2d px, double& z);
   void refine_subcell(DenseCorrespondence& c) const;
   // u = argmin Σ w_i ‖L_i u − e_i‖² over used_ (weights from used_[i].weight).
   Twist weighted_least_squares() const;
@@ -107,6 +120,7 @@ class DenseCorrespondenceVs {
   std::vector<float> similarity_;                                 // (1024 current, 1024 goal) cosine
   std::vector<int> best_goal_of_current_, best_current_of_goal_;  // (1024)
   std::vector<float> column_best_;                                // (1024) best similarity per goal cell
+  std::vector<uint8_t> goal_cell_has_depth_;                      // (1024), all 1 without a goal depth
   std::vector<float> depth_window_;                               // valid depths of one window
   std::vector<DenseCorrespondence> candidates_, used_;
   std::vector<double> residuals_, sorted_residuals_;
