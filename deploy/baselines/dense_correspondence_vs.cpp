@@ -47,11 +47,8 @@ void check_options(const DenseCorrespondenceVsOptions& o) {
          std::to_string(o.max_depth));
   if (!(o.min_depth_coverage > 0 && o.min_depth_coverage <= 1))
     fail("min_depth_coverage must lie in (0, 1], got " + std::to_string(o.min_depth_coverage));
-  if (!(o.min_margin >= 0 && o.min_margin <= 2)) fail("min_margin must lie in [0, 2]");
-  if (o.margin_neighbourhood < 0 || o.margin_neighbourhood >= kGrid / 2)
-    fail("margin_neighbourhood must lie in [0, 15], got " + std::to_string(o.margin_neighbourhood));
   if (o.robust_iterations < 0) fail("robust_iterations must be ≥ 0");
-  if (!(o.huber_k > 0)) fail("huber_k must be > 0");
+  if (!(o.huber_k > 0) || !(o.tukey_c > 0)) fail("huber_k and tukey_c must be > 0");
 }
 
 // Peak offset, in [−0.5, 0.5] cells, of a Gaussian through (−1, l), (0, c), (1, r), i.e. of a parabola
@@ -136,13 +133,6 @@ void DenseCorrespondenceVs::match_mutual_nearest() {
     const float* row = similarity_.data() + size_t(c) * size_t(n);
     const float s = row[g];
     if (s < opt_.min_similarity) continue;
-    if (opt_.min_margin > 0) {
-      const int gy = g / kGrid, gx = g % kGrid, r = opt_.margin_neighbourhood;
-      float rival = -1.f;
-      for (int o = 0; o < kCells; ++o)
-        if (std::abs(o / kGrid - gy) > r || std::abs(o % kGrid - gx) > r) rival = std::max(rival, row[o]);
-      if (double(s - rival) < opt_.min_margin) continue;
-    }
     ++counts_.similar;
     DenseCorrespondence m;
     m.goal_cell = g;
@@ -270,9 +260,17 @@ CameraVelocityStep DenseCorrespondenceVs::step(const cv::Mat& current_rgb, const
     // Residual norms of 2-vectors: their median is about 1.18 σ for Gaussian components.
     const double sigma = *mid / 1.1774;
     if (!(sigma > 1e-12)) break;  // the points agree (to rounding): nothing to down-weight
-    const double threshold = opt_.huber_k * sigma;
-    for (size_t i = 0; i < used_.size(); ++i)
-      used_[i].weight = residuals_[i] <= threshold ? 1.0 : threshold / residuals_[i];
+    if (opt_.robust_weight == DenseCorrespondenceVsOptions::RobustWeight::kHuber) {
+      const double threshold = opt_.huber_k * sigma;
+      for (size_t i = 0; i < used_.size(); ++i)
+        used_[i].weight = residuals_[i] <= threshold ? 1.0 : threshold / residuals_[i];
+    } else {
+      const double cutoff = opt_.tukey_c * sigma;
+      for (size_t i = 0; i < used_.size(); ++i) {
+        const double q = residuals_[i] / cutoff;
+        used_[i].weight = q < 1 ? (1 - q * q) * (1 - q * q) : 0.0;
+      }
+    }
     u = weighted_least_squares();
   }
   out.camera_velocity = -opt_.gain * u;

@@ -7,13 +7,16 @@
 //
 // Eye-to-hand: the camera is fixed and the target moves. The law is the eye-in-hand one, so it only makes
 // sense for points rigidly attached to the target. Static background correspondences have s = s* whatever
-// the robot does: each adds rows L_i v = 0 to the least squares, i.e. a vote for "do not move", which
-// shrinks and biases every command (a wall filling half the frame halves the gain and turns the rest of
-// the answer toward a rotation that keeps the background still). No mask or tag may be used, so they are
-// removed by depth alone: pixels without geometry (depth 0 or non-finite: the simulator's background
-// plate, a real sensor's invalid returns) carry no point, and a depth window [min_depth, max_depth],
-// set to the rig's working volume, drops a wall or table behind it. Arm links inside that volume move,
-// but not rigidly with the target; the optional Huber reweighting down-weights such disagreeing points.
+// the robot does, and each adds rows L_i v = 0 to the least squares. Where no twist can move the target
+// and keep the background still (a turn about the optical axis, an approach), they vote against the
+// motion and hold the command back (a textured wall holds an in-plane turn to ~0, see the tests); where
+// parallax allows it (a lateral shift, wall behind the target), the twist gains a rotation about the
+// camera centre that the target does not need. No mask or tag may be used, so they are removed by depth
+// alone: pixels without geometry (depth 0 or non-finite: the simulator's background plate, a real
+// sensor's invalid returns) carry no point, a depth window [min_depth, max_depth] set to the rig's
+// working volume drops a wall or table behind it, and an optional goal depth image keeps goal cells off
+// the background too. Arm links inside the volume move, but not rigidly with the target; the robust
+// reweighting down-weights such disagreeing points.
 #include <cstdint>
 #include <memory>
 #include <vector>
@@ -29,17 +32,15 @@
 
 namespace wm::deploy {
 
+// The defaults reproduce ViT-VS: plain mutual nearest neighbours, patch centres as points, plain least
+// squares. In the camera-only loop of tests/test_dense_vs.cpp (weight-free backbone, textured plane) that
+// leaves ~20 mm and a growing rotation; subcell = true with Tukey reweighting converges to a few mm and
+// ~2°.
 struct DenseCorrespondenceVsOptions {
   double gain = 0.5;            // λ of v_c = −λ L⁺ (s − s*), 1/s
   double min_similarity = 0.5;  // cosine similarity a mutual nearest neighbour needs to be kept
-  // Ambiguity (not in ViT-VS, whose DINOv2 features on textured targets rarely need it): a kept match's
-  // similarity must beat the current cell's best goal cell outside the match's (2n+1)² neighbourhood by
-  // this margin. Textureless cells (a plain board, a blank wall) are all alike, so their mutual nearest
-  // neighbours are decided by sensor noise and point anywhere; a margin of a few hundredths removes them.
-  double min_margin = 0.0;
-  int margin_neighbourhood = 1;  // n: cells next to the best one are alike by construction, not rivals
-  int max_correspondences = 0;   // the law uses at most this many, the most similar first (0 = all)
-  int min_correspondences = 6;   // fewer surviving correspondences: no command (ok = false)
+  int max_correspondences = 0;  // the law uses at most this many, the most similar first (0 = all)
+  int min_correspondences = 6;  // fewer surviving correspondences: no command (ok = false)
   // Refine each current point below a cell by a Gaussian peak through the goal descriptor's similarity
   // to the current cell's left/right and upper/lower neighbours. ViT-VS uses the patch centres as they
   // are; refining removes the half-cell quantization of s (10 px at 640×480) that limits precision.
@@ -47,10 +48,12 @@ struct DenseCorrespondenceVsOptions {
   // Depth of a current point: median of the valid depth pixels in a cell-sized window centred on it.
   double min_depth = 0.05, max_depth = 4.0;  // m: the working volume; outside it a pixel is not valid
   double min_depth_coverage = 0.5;           // fraction of the window's pixels that must be valid
-  // Iteratively reweighted least squares with Huber weights on the per-point residual ‖L_i u − e_i‖,
-  // scale from the residuals' median (0 = plain least squares, as ViT-VS).
+  // Iteratively reweighted least squares on the per-point residual r_i = ‖L_i u − e_i‖, the scale σ from
+  // the residuals' median (0 iterations = plain least squares, as ViT-VS). Huber: w = min(1, k σ / r);
+  // Tukey's biweight: w = (1 − (r / c σ)²)² below c σ, else 0, which drops gross mismatches entirely.
   int robust_iterations = 0;
-  double huber_k = 1.345;  // threshold in robust standard deviations
+  enum class RobustWeight { kHuber, kTukey } robust_weight = RobustWeight::kHuber;
+  double huber_k = 1.345, tukey_c = 4.685;  // in robust standard deviations (95 % Gaussian efficiency)
 };
 
 // One correspondence the law used: goal cell ↔ current cell, their points in frame pixels.
@@ -65,7 +68,7 @@ struct DenseCorrespondence {
 // How many correspondences survived each stage of the last step (for logging).
 struct DenseCorrespondenceCounts {
   int mutual = 0;      // mutual nearest neighbours (goal cells with a depth, when a goal depth was given)
-  int similar = 0;     // … at or above min_similarity and unambiguous by min_margin
+  int similar = 0;     // … at or above min_similarity
   int with_depth = 0;  // … with a valid depth at the current point
   int used = 0;        // … after the max_correspondences cut
 };
