@@ -238,6 +238,10 @@ TEST(DenseVs, TooFewCorrespondencesWithoutGeometryIsNotOk) {
   // Wrong inputs say what is wrong.
   EXPECT_THROW(law.step(img, cv::Mat(k.height, k.width, CV_16U, cv::Scalar(0))), std::invalid_argument);
   EXPECT_THROW(law.step(cv::Mat(240, 320, CV_8UC3), no_geometry), std::invalid_argument);
+  // The backbone factory's default (the weight-free oriented-gradient backbone) behind the config overload.
+  DenseCorrespondenceVs from_config(BackboneConfig{}, k, img);
+  EXPECT_EQ(from_config.goal_descriptors().dim, from_config.backbone().dim());
+  EXPECT_FALSE(from_config.step(img, no_geometry).ok);
   DenseCorrespondenceVsOptions bad;
   bad.min_correspondences = 2;
   EXPECT_THROW(DenseCorrespondenceVs(default_backbone(), k, img, bad), std::invalid_argument);
@@ -288,8 +292,10 @@ TEST(DenseVs, RenderedBackgroundPlateDropsOutByDepth) {
 // A camera-only RGB-D rendering of a textured planar target (the board's 0.297 × 0.210 m, printed with a
 // smooth random texture): the texture warped by the plane's homography over a static textured background
 // plate without geometry (depth 0), depth from the ray–plane intersection, Gaussian sensor noise. The
-// simulator's board is plain apart from its 6.6 cm tag, too little texture for dense matching (see the
-// report in the commit); this target is what ViT-VS's dense matching needs.
+// simulator's board is plain apart from its 6.6 cm tag: with the weight-free backbone most of its ~50
+// mutual matches pair plain cells at random, and the same loop on rendered frames diverges from the first
+// step (even from 2.7 cm / 3° at 0.5 m, plain or with sub-cell points and Tukey weights). A textured
+// target is what ViT-VS's dense matching needs.
 struct TexturedPlaneScene {
   Intrinsics k;
   double width = 0.297, height = 0.210, noise_sigma = 2.0;

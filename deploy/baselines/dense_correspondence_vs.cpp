@@ -81,7 +81,6 @@ DenseCorrespondenceVs::DenseCorrespondenceVs(std::unique_ptr<nn::Backbone> backb
   check_options(opt_);
   check_image(goal_rgb, CV_8UC3, k_, "goal RGB image");
   describe_frame(*backbone_, goal_rgb, goal_, resize_scratch_);
-  current_.frame_width = goal_.frame_width, current_.frame_height = goal_.frame_height;  // for depth_at
   goal_cell_has_depth_.assign(size_t(kCells), 1);
   if (!goal_depth.empty()) {
     check_image(goal_depth, CV_32F, k_, "goal depth image");
@@ -156,7 +155,7 @@ void DenseCorrespondenceVs::refine_subcell(DenseCorrespondence& m) const {
 }
 
 bool DenseCorrespondenceVs::depth_at(const cv::Mat& depth, cv::Point2d px, double& z) {
-  const double half_w = 0.5 * current_.cell_width(), half_h = 0.5 * current_.cell_height();
+  const double half_w = 0.5 * k_.width / kGrid, half_h = 0.5 * k_.height / kGrid;  // one cell
   const int x0 = std::max(0, int(std::ceil(px.x - half_w))),
             x1 = std::min(depth.cols - 1, int(std::floor(px.x + half_w)));
   const int y0 = std::max(0, int(std::ceil(px.y - half_h))),
@@ -188,6 +187,7 @@ Twist DenseCorrespondenceVs::weighted_least_squares() const {
   for (const DenseCorrespondence& m : used_) {
     const double x = (m.current_px.x - k_.cx) / k_.fx, y = (m.current_px.y - k_.cy) / k_.fy;
     const Eigen::Vector2d e((m.current_px.x - m.goal_px.x) / k_.fx, (m.current_px.y - m.goal_px.y) / k_.fy);
+    // L at the current point with the current depth, as ViT-VS (not at s* with the goal's depth).
     const Eigen::Matrix<double, 2, 6> L = point_interaction_matrix(x, y, m.depth);
     A.noalias() += m.weight * L.transpose() * L;
     b.noalias() += m.weight * L.transpose() * e;
