@@ -1,7 +1,8 @@
 // The ViT-VS-E2H baseline's image-space law (deploy/baselines/dense_correspondence_vs.h): the point
 // interaction matrix against the pinhole projection, mutual-nearest-neighbour correspondences on a known
-// image shift, static background removal by depth, and camera-only closed-loop convergence on the
-// simulator's renderer (the target moved by the opposite of the commanded camera twist, as eye-to-hand).
+// image shift, static background removal by depth (synthetic wall, the simulator's background plate),
+// and camera-only closed-loop convergence on a textured planar target (the target moved by the opposite
+// of the commanded camera twist, as eye-to-hand).
 #include <gtest/gtest.h>
 
 #include <algorithm>
@@ -49,7 +50,7 @@ Eigen::Vector2d project(const Eigen::Vector3d& X) { return {X.x() / X.z(), X.y()
 
 double rotation_angle(const Eigen::Matrix3d& R) { return Eigen::AngleAxisd(R).angle(); }
 
-// A smooth random texture (CV_8UC3 RGB), side × side px: blurred noise at two scales, so every cell of the
+// A smooth random texture (CV_8UC3 RGB), width × height px: blurred noise at two scales, so every cell of the
 // 32×32 grid sees gradients.
 cv::Mat texture(int width, int height, uint64_t seed) {
   cv::Mat noise(height, width, CV_32FC3), fine(height, width, CV_32FC3);
