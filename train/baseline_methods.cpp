@@ -83,11 +83,13 @@ class TagLawController final : public ForwardingController {
 class DenseLawController final : public ForwardingController {
  public:
   DenseLawController(const BaselineConfig& cfg, const deploy::SceneConfig& scene,
-                     const deploy::RM75Kinematics& kinematics, const cv::Mat& goal_rgb)
+                     const deploy::RM75Kinematics& kinematics, const cv::Mat& goal_rgb,
+                     const cv::Mat& goal_depth)
       : kin_(kinematics), mapping_(kin_, scene.camera_pose(), cfg.damping) {
     deploy::DenseCorrespondenceVsOptions opt = cfg.dense;
     opt.gain = cfg.lambda;
-    law_ = std::make_unique<deploy::DenseCorrespondenceVs>(cfg.backbone, scene.intrinsics, goal_rgb, opt);
+    law_ = std::make_unique<deploy::DenseCorrespondenceVs>(cfg.backbone, scene.intrinsics, goal_rgb, opt,
+                                                           goal_depth);
     inner_ = std::make_unique<deploy::ImageLawController>(
         "ViT-VS-E2H", [this](const Frame& frame) { return law_->step(frame.rgb, frame.depth); }, mapping_,
         cfg.bounds, /*needs_depth=*/true);
@@ -145,8 +147,18 @@ class BaselineMethod final : public TrialMethod {
   }
   TrialSetup prepare(deploy::SimRig& rig, const TrialPair& pair, const TrialsConfig& cfg) const override {
     TrialSetup s;
-    s.goal_rgb = render_trial_goal(rig, pair);
-    s.controller = make_baseline_controller(cfg_, cfg.rig.scene, rig.kinematics(), s.goal_rgb);
+    cv::Mat goal_depth;
+    if (cfg_.method == "vit-vs") {
+      // ViT-VS-E2H's RGB-D camera takes the goal image with its depth; the same render as every method's
+      // goal.
+      rig.sim_robot().reset(pair.goal);
+      const deploy::RenderOutput goal = rig.render_now(pair.goal_seed);
+      s.goal_rgb = goal.rgb;
+      goal_depth = goal.depth;
+    } else {
+      s.goal_rgb = render_trial_goal(rig, pair);
+    }
+    s.controller = make_baseline_controller(cfg_, cfg.rig.scene, rig.kinematics(), s.goal_rgb, goal_depth);
     return s;
   }
 
@@ -204,7 +216,11 @@ BaselineConfig parse_baseline_config(const std::string& text, const std::string&
   if (d.max_depth <= d.min_depth) v.fail("max_depth", "must exceed min_depth");
   d.min_depth_coverage = v.number_in("min_depth_coverage", 0, 1, d.min_depth_coverage);
   d.robust_iterations = int(v.integer_in("robust_iterations", 0, 100, d.robust_iterations));
+  const std::string robust = v.choice("robust_weight", {"huber", "tukey"}, "huber");
+  d.robust_weight = robust == "huber" ? deploy::DenseCorrespondenceVsOptions::RobustWeight::kHuber
+                                      : deploy::DenseCorrespondenceVsOptions::RobustWeight::kTukey;
   d.huber_k = v.number_in("huber_k", 1e-3, 100, d.huber_k);
+  d.tukey_c = v.number_in("tukey_c", 1e-3, 100, d.tukey_c);
   v.finish();
   ConfigReader n = r.child("vsnet", true);
   c.weights = n.string("weights", "");
@@ -224,20 +240,24 @@ BaselineConfig load_baseline_config(const std::string& path) {
 std::unique_ptr<deploy::VisualController> make_baseline_controller(const BaselineConfig& cfg,
                                                                    const deploy::SceneConfig& scene,
                                                                    const deploy::RM75Kinematics& kinematics,
-                                                                   const cv::Mat& goal_rgb) {
+                                                                   const cv::Mat& goal_rgb,
+                                                                   const cv::Mat& goal_depth) {
   if (cfg.method == "moment-vs") {
     return std::make_unique<TagLawController<deploy::MomentVs>>(
-        baseline_display_name(cfg.method), cfg, scene, kinematics, goal_rgb, [&](const deploy::TagObservation& goal) {
+        baseline_display_name(cfg.method), cfg, scene, kinematics, goal_rgb,
+        [&](const deploy::TagObservation& goal) {
           return deploy::MomentVs(scene.intrinsics, goal, cfg.lambda, cfg.invariants);
         });
   }
   if (cfg.method == "ibvs") {
     return std::make_unique<TagLawController<deploy::PointIbvs>>(
-        baseline_display_name(cfg.method), cfg, scene, kinematics, goal_rgb, [&](const deploy::TagObservation& goal) {
+        baseline_display_name(cfg.method), cfg, scene, kinematics, goal_rgb,
+        [&](const deploy::TagObservation& goal) {
           return deploy::PointIbvs(scene.intrinsics, goal, cfg.lambda);
         });
   }
-  if (cfg.method == "vit-vs") return std::make_unique<DenseLawController>(cfg, scene, kinematics, goal_rgb);
+  if (cfg.method == "vit-vs")
+    return std::make_unique<DenseLawController>(cfg, scene, kinematics, goal_rgb, goal_depth);
   if (cfg.method == "vsnet") {
     if (cfg.weights.empty())
       throw std::invalid_argument("vsnet baseline: no weights (the config's vsnet.weights or --weights)");

@@ -41,7 +41,8 @@ struct BaselineConfig {
 // {"method", "description", "lambda", "damping", "bounds": {"max_linear_m_s", "max_angular_rad_s"},
 //  "moment_vs": {"invariants": "sx_sy" | "px_py"},
 //  "vit_vs": {"backbone": {...}, "min_similarity", "max_correspondences", "min_correspondences", "subcell",
-//             "min_depth", "max_depth", "min_depth_coverage", "robust_iterations", "huber_k"},
+//             "min_depth", "max_depth", "min_depth_coverage", "robust_iterations", "robust_weight": "huber" |
+//             "tukey", "huber_k", "tukey_c"},
 //  "vsnet": {"weights", "gain", "max_step_m", "max_step_deg"}}
 BaselineConfig parse_baseline_config(const std::string& text, const std::string& where);
 BaselineConfig load_baseline_config(const std::string& path);
@@ -53,11 +54,13 @@ std::string baseline_display_name(const std::string& method);
 std::unique_ptr<TrialMethod> make_baseline_method(const BaselineConfig& cfg);
 
 // The controller of a baseline for one goal image on a rig with `scene`'s camera; what make_baseline_method's
-// trials use, exposed for tests. goal_rgb: CV_8UC3 RGB. Throws when the goal is unusable for the method
-// (e.g. no tag found by the baseline's own detector).
+// trials use, exposed for tests. goal_rgb: CV_8UC3 RGB; goal_depth: CV_32F metres, the RGB-D camera's depth
+// of the goal image (vit-vs only, optional; ignored by the others). Throws when the goal is unusable for
+// the method (e.g. no tag found by the baseline's own detector).
 std::unique_ptr<deploy::VisualController> make_baseline_controller(const BaselineConfig& cfg,
                                                                    const deploy::SceneConfig& scene,
                                                                    const deploy::RM75Kinematics& kinematics,
-                                                                   const cv::Mat& goal_rgb);
+                                                                   const cv::Mat& goal_rgb,
+                                                                   const cv::Mat& goal_depth = cv::Mat());
 
 }  // namespace wm::train
