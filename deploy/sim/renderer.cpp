@@ -288,8 +288,13 @@ RenderOutput Renderer::render(const SceneState& state, uint64_t frame_seed) cons
   auto shade = [&](const Vec3& n) { return ambient + intensity * std::max(0.0f, -n.dot(L)); };
   const int N = tag_texture_.cols;
   const float ext = float(tex_extent_);
+  const bool printed = cfg_.board_print == "textured";
+  const float quiet = ext + 0.01f;  // the print keeps 1 cm of white around the tag's own border
   auto board_albedo = [&](float x, float y) {
-    if (std::abs(x) >= ext || std::abs(y) >= ext) return kBoardWhite;
+    if (std::abs(x) >= ext || std::abs(y) >= ext) {
+      if (!printed || std::max(std::abs(x), std::abs(y)) < quiet) return kBoardWhite;
+      return kBoardWhite * (0.25f + 0.75f * fbm(x * 40.0f, y * 40.0f, 0x5eed));
+    }
     float cu = (x + ext) / (2 * ext) * N - 0.5f, cv = (ext - y) / (2 * ext) * N - 0.5f;
     cu = std::clamp(cu, 0.0f, N - 1.0f), cv = std::clamp(cv, 0.0f, N - 1.0f);
     int iu = std::min(int(cu), N - 2), iv = std::min(int(cv), N - 2);
@@ -378,7 +383,7 @@ RenderOutput Renderer::render(const SceneState& state, uint64_t frame_seed) cons
                 }
               alb = acc * (1.0f / 9.0f);
             } else {
-              alb = kBoardWhite;
+              alb = board_albedo(x, y);
             }
           }
           col = Vec3::Constant(alb * shade(n));

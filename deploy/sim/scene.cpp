@@ -85,6 +85,7 @@ SceneConfig parse_scene_config(ConfigReader& reader) {
     c.tag_size = r.number_in("tag_size", 1e-4, 10, c.tag_size);
     if (c.tag_size * 1.25 > std::min(c.board_width, c.board_height))
       r.fail("tag_size", "tag with its white border does not fit on the board");
+    c.board_print = r.choice("board_print", {"plain", "textured"}, c.board_print);
     c.hemisphere_radius = r.number_in("hemisphere_radius", 1e-4, 10, c.hemisphere_radius);
     c.capsule_radius = r.number_in("capsule_radius", 1e-4, 10, c.capsule_radius);
     c.capsule_length = r.number_in("capsule_length", 0, 10, c.capsule_length);

@@ -52,6 +52,10 @@ struct SceneConfig {
   // Target.
   std::string target = "board";  // "board", "hemisphere", "capsule"
   double board_width = 0.297, board_height = 0.210, tag_size = 0.066125;
+  // What is printed on the board around the tag's white quiet zone: "plain" (white, the default: the
+  // datasets and the default trial set) or "textured" (a grey value-noise print, the kind of printed board a
+  // dense-descriptor method such as ViT-VS needs to find correspondences on).
+  std::string board_print = "plain";
   double hemisphere_radius = 0.04;
   double capsule_radius = 0.01, capsule_length = 0.07;  // silicone-finger-like: length between cap centres
 
@@ -63,8 +67,8 @@ struct SceneConfig {
 // Layout: {"camera": {fx, fy, cx, cy, width, height, position, look_at, up},
 //          "background": {type, seed}, "lighting": {ambient, direction, intensity, exposure_jitter},
 //          "sensor": {noise_sigma, blur_sigma}, "distractor": {enabled, size, speed, distance},
-//          "target": {type, board_width, board_height, tag_size, hemisphere_radius, capsule_radius,
-//                     capsule_length}}
+//          "target": {type, board_width, board_height, tag_size, board_print, hemisphere_radius,
+//                     capsule_radius, capsule_length}}
 // Throws ConfigError naming the key on unknown keys, wrong types and impossible values.
 SceneConfig parse_scene_config(ConfigReader& reader);
 
