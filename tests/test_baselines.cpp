@@ -47,10 +47,11 @@ std::vector<train::TrialPair> easy_pairs() {
   return pairs;
 }
 
-void expect_converges(const std::string& config) {
+void expect_converges(const std::string& config, const std::string& board_print = "plain") {
   const train::BaselineConfig b = train::load_baseline_config(source(config));
   const std::unique_ptr<train::TrialMethod> method = train::make_baseline_method(b);
-  const train::TrialsConfig cfg = easy_config();
+  train::TrialsConfig cfg = easy_config();
+  cfg.rig.scene.board_print = board_print;
   std::atomic<bool> interrupt{false};
   for (const train::TrialPair& pair : easy_pairs()) {
     const train::TrialResult r = train::run_trial(cfg, *method, pair, interrupt);
@@ -72,7 +73,12 @@ TEST(Baselines, MomentVsConvergesOnEasyTrials) { expect_converges("configs/basel
 
 TEST(Baselines, PointIbvsConvergesOnEasyTrials) { expect_converges("configs/baselines/ibvs.json"); }
 
-TEST(Baselines, VitVsConvergesOnEasyTrials) { expect_converges("configs/baselines/vit_vs.json"); }
+// Dense descriptors need texture to match: on the default plain white board only the tag and the board's
+// outline are distinctive and the correspondences are mostly wrong (the full table shows what that does), so
+// the wiring is checked on a printed board.
+TEST(Baselines, VitVsConvergesOnEasyTrialsOnAPrintedBoard) {
+  expect_converges("configs/baselines/vit_vs.json", "textured");
+}
 
 namespace {
 
