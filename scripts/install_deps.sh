@@ -3,7 +3,7 @@
 # Sourced or run by scripts/test.sh, scripts/demo.sh and scripts/paper.sh.
 set -euo pipefail
 packages=(g++ cmake make binutils libeigen3-dev nlohmann-json3-dev libgtest-dev libgmock-dev libopencv-dev
-  python3 python3-numpy python3-torch python3-h5py libhdf5-dev)
+  python3 python3-numpy python3-torch python3-h5py libhdf5-dev libvisp-dev)
 missing=()
 for p in "${packages[@]}"; do
   dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")
