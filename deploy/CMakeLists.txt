@@ -17,7 +17,7 @@ add_library(wmvs_deploy STATIC ${WMVS_DEPLOY_SOURCES})
 # ViSP 3.5's headers are not valid C++20 (vpArray2D declares constructors as vpArray2D<Type>(), which GCC 11+
 # rejects in C++20 mode), so the translation units that include them compile as C++17 (the later -std wins);
 # their own headers are ViSP-free, so everything else stays C++20. List every .cpp that includes ViSP here.
-set_source_files_properties(${CMAKE_CURRENT_SOURCE_DIR}/baselines/moment_vs.cpp
+set_source_files_properties(${CMAKE_CURRENT_SOURCE_DIR}/baselines/moment_vs.cpp ${CMAKE_CURRENT_SOURCE_DIR}/baselines/point_ibvs.cpp
                             ${CMAKE_CURRENT_SOURCE_DIR}/baselines/tag_features.cpp PROPERTIES COMPILE_OPTIONS -std=c++17)
 target_include_directories(wmvs_deploy PUBLIC ${OpenCV_INCLUDE_DIRS})
 target_link_libraries(wmvs_deploy PUBLIC wmvs_nn wmvs_core ${OpenCV_LIBS} Eigen3::Eigen nlohmann_json::nlohmann_json

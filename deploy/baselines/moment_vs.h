@@ -9,14 +9,19 @@
 // v_c = −λ L⁺ (s − s*), λ = 0.4.
 //
 // Invariants: the tag is a square, i.e. centrally symmetric, so its odd centred moments vanish up to the
-// perspective distortion; ViSP documents S_x, S_y as the choice for symmetric objects, the paper writes
-// (x_g, y_g, a_n, s_x, s_y, α), and in tests/test_geometric_vs.cpp they converge where P_x, P_y (whose
-// interaction rows vanish at a symmetric shape) stall a few pixels off. Both are selectable.
+// perspective distortion; ViSP documents S_x, S_y as the choice for symmetric objects and the paper writes
+// (x_g, y_g, a_n, s_x, s_y, α). In the kinematic runs of tests/test_geometric_vs.cpp from ten 30° / 19 cm
+// starts, S_x, S_y reached the goal from 5, P_x, P_y (whose interaction rows vanish at a symmetric shape)
+// from 1, settling ~45° off otherwise. Both are selectable; S_x, S_y is the default.
 //
 // Inherent limits (properties of the method on this target, not of the implementation): a square seen
 // fronto-parallel has isotropic second-order moments, so α and S_x, S_y are undefined there (the
-// constructor rejects such a goal); and quarter turns of the square about its normal give the same region,
-// hence the same features, so large in-plane rotations can settle in a symmetric false equilibrium.
+// constructor rejects such a goal, and step() reports !ok when a trajectory crosses it); and quarter turns of
+// the square about its normal give the same region, hence the same features, so large rotations can settle
+// in a false equilibrium a quarter turn off (3 of the 10 starts above).
+//
+// ViSP 3.5 quirk kept as is: its dense-polygon ∂xn/∂vx carries −A·xn where the derivative has −A·xn/2 (a
+// small error in L only for a tilted plane; tests pin it down).
 #include <memory>
 #include <optional>
 #include <string>

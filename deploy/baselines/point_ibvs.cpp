@@ -4,7 +4,7 @@
 #include <stdexcept>
 #include <string>
 
-#include <Eigen/SVD>
+#include <visp3/core/vpMatrix.h>
 
 namespace wm::deploy {
 
@@ -18,15 +18,23 @@ PointInteractionRow point_interaction_matrix(double x, double y, double Z) {
   return L;
 }
 
-Eigen::MatrixXd pseudo_inverse(const Eigen::MatrixXd& m) {
-  Eigen::JacobiSVD<Eigen::MatrixXd> svd(m, Eigen::ComputeThinU | Eigen::ComputeThinV);
-  const Eigen::VectorXd& sigma = svd.singularValues();
-  const double cutoff = sigma.size() > 0 ? 1e-6 * sigma(0) : 0;
-  Eigen::VectorXd inverse_sigma = Eigen::VectorXd::Zero(sigma.size());
-  for (Eigen::Index i = 0; i < sigma.size(); ++i)
-    if (sigma(i) > cutoff) inverse_sigma(i) = 1 / sigma(i);
-  return svd.matrixV() * inverse_sigma.asDiagonal() * svd.matrixU().transpose();
+template <int Rows>
+Eigen::Matrix<double, 6, Rows> pseudo_inverse(const Eigen::Matrix<double, Rows, 6>& m) {
+  // ViSP's SVD pseudo-inverse, the one vpServo applies in Moment-VS, so both laws invert alike. (Eigen's own
+  // decompositions would do, but GCC 12 reports false -Wmaybe-uninitialized in their AVX-512 kernels under
+  // -march=native, GCC bug 105593.)
+  vpMatrix visp_m(Rows, 6);
+  for (int r = 0; r < Rows; ++r)
+    for (int c = 0; c < 6; ++c) visp_m[r][c] = m(r, c);
+  const vpMatrix visp_inverse = visp_m.pseudoInverse(1e-6);
+  Eigen::Matrix<double, 6, Rows> inverse;
+  for (int r = 0; r < 6; ++r)
+    for (int c = 0; c < Rows; ++c) inverse(r, c) = visp_inverse[r][c];
+  return inverse;
 }
+
+template Eigen::Matrix<double, 6, 6> pseudo_inverse<6>(const Eigen::Matrix<double, 6, 6>&);
+template Eigen::Matrix<double, 6, 8> pseudo_inverse<8>(const Eigen::Matrix<double, 8, 6>&);
 
 PointIbvs::PointIbvs(const Intrinsics& intrinsics, const TagObservation& goal, double lambda)
     : intrinsics_(intrinsics), lambda_(lambda) {
@@ -73,8 +81,12 @@ CameraVelocityStep PointIbvs::step(const TagObservation& current) const {
     return out;
   }
   const PointFeatures error = f.s - goal_s_;
-  out.feature_error = error.norm();
-  out.camera_velocity = -lambda_ * pseudo_inverse(f.L) * error;
+  // A plain loop, not error.norm(): GCC 12 flags Eigen's 8-wide AVX-512 reduction with a false
+  // -Wmaybe-uninitialized (GCC bug 105593) under -march=native.
+  double squared = 0;
+  for (int i = 0; i < 8; ++i) squared += error(i) * error(i);
+  out.feature_error = std::sqrt(squared);
+  out.camera_velocity = -lambda_ * pseudo_inverse<8>(f.L) * error;
   if (!out.camera_velocity.allFinite()) {
     out.camera_velocity.setZero();
     out.why = "PointIbvs: non-finite camera velocity";

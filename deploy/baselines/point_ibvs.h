@@ -20,9 +20,10 @@ using PointInteractionRow = Eigen::Matrix<double, 2, 6>;  // one point's (ẋ, �
 //   ẋ = −vx/Z + x vz/Z + x y ωx − (1 + x²) ωy + y ωz,  ẏ = −vy/Z + y vz/Z + (1 + y²) ωx − x y ωy − x ωz.
 PointInteractionRow point_interaction_matrix(double x, double y, double Z);
 
-// The Moore–Penrose pseudo-inverse (SVD, singular values below 1e-6 × the largest treated as zero, as
-// ViSP's vpMatrix::pseudoInverse does).
-Eigen::MatrixXd pseudo_inverse(const Eigen::MatrixXd& m);
+// The Moore–Penrose pseudo-inverse of a k×6 interaction matrix: ViSP's vpMatrix::pseudoInverse (SVD,
+// singular values below 1e-6 × the largest count as zero). Instantiated for k = 6 and 8.
+template <int Rows>
+Eigen::Matrix<double, 6, Rows> pseudo_inverse(const Eigen::Matrix<double, Rows, 6>& m);
 
 class PointIbvs {
  public:
