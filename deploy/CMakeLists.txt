@@ -1,9 +1,9 @@
 # Robot and camera interfaces, RM75 kinematics, the simulated rig, drivers, and the runtime.
 find_package(OpenCV 4 REQUIRED COMPONENTS core imgproc imgcodecs calib3d video videoio aruco)
 # ViSP 3.5 (Debian libvisp-dev) for the geometric baselines in deploy/baselines/: image moments and their
-# interaction matrices (core, visual_features), the control law (vs) and its own AprilTag detector
-# (detection). Its imported targets carry their include directories as SYSTEM, so its headers' warnings stay
-# out of our -Wall -Wextra build. VISPConfig.cmake overwrites CMAKE_CXX_STANDARD (to its own 17) and appends to
+# interaction matrices (core, visual_features), the control law (vs) and their own AprilTag detector
+# (detection). Its headers live in /usr/include/x86_64-linux-gnu, a compiler system directory, so they add no
+# -Wall -Wextra warnings. VISPConfig.cmake overwrites CMAKE_CXX_STANDARD (with its own 17) and appends to
 # CMAKE_CXX_FLAGS in the calling scope, so both are restored after it: the project stays C++20.
 set(WMVS_SAVED_CXX_STANDARD ${CMAKE_CXX_STANDARD})
 set(WMVS_SAVED_CXX_FLAGS "${CMAKE_CXX_FLAGS}")
@@ -17,11 +17,13 @@ add_library(wmvs_deploy STATIC ${WMVS_DEPLOY_SOURCES})
 # ViSP 3.5's headers are not valid C++20 (vpArray2D declares constructors as vpArray2D<Type>(), which GCC 11+
 # rejects in C++20 mode), so the translation units that include them compile as C++17 (the later -std wins);
 # their own headers are ViSP-free, so everything else stays C++20. List every .cpp that includes ViSP here.
-set_source_files_properties(${CMAKE_CURRENT_SOURCE_DIR}/baselines/moment_vs.cpp ${CMAKE_CURRENT_SOURCE_DIR}/baselines/point_ibvs.cpp
-                            ${CMAKE_CURRENT_SOURCE_DIR}/baselines/tag_features.cpp PROPERTIES COMPILE_OPTIONS -std=c++17)
+set_source_files_properties(
+  ${CMAKE_CURRENT_SOURCE_DIR}/baselines/moment_vs.cpp ${CMAKE_CURRENT_SOURCE_DIR}/baselines/point_ibvs.cpp
+  ${CMAKE_CURRENT_SOURCE_DIR}/baselines/tag_features.cpp PROPERTIES COMPILE_OPTIONS -std=c++17)
 target_include_directories(wmvs_deploy PUBLIC ${OpenCV_INCLUDE_DIRS})
-target_link_libraries(wmvs_deploy PUBLIC wmvs_nn wmvs_core ${OpenCV_LIBS} Eigen3::Eigen nlohmann_json::nlohmann_json
-                                         visp_core visp_visual_features visp_vs visp_detection)
+target_link_libraries(wmvs_deploy PUBLIC wmvs_nn wmvs_core ${OpenCV_LIBS} Eigen3::Eigen nlohmann_json::nlohmann_json)
+# PRIVATE: no public header includes ViSP (pimpl), so consumers only link it, without its include paths.
+target_link_libraries(wmvs_deploy PRIVATE visp_core visp_visual_features visp_vs visp_detection)
 
 # The runtime: deploy/ and, through it, only the objects of nn/ and core/ it references (the inference
 # kernels, GEMM, the safetensors container, config reading). tests/test_servo.cpp checks that no Tensor,
