@@ -6,6 +6,7 @@
 #include <gtest/gtest.h>
 
 #include <algorithm>
+#include <chrono>
 #include <cmath>
 #include <cstdio>
 #include <limits>
@@ -480,7 +481,7 @@ TEST(BaselineTagDetector, AgreesWithTheRenderersTruthAndTheEvaluator) {
   Rng rng(99);
   int in_view = 0, detected = 0;
   std::vector<double> errors;
-  double bias_u = 0, bias_v = 0, max_vs_evaluator = 0;
+  double bias_u = 0, bias_v = 0, max_vs_evaluator = 0, detect_seconds = 0;
   for (int i = 0; i < 40; ++i) {
     const double z = rng.uniform(0.5, 1.2);
     const Pose cam_T_board =
@@ -491,7 +492,9 @@ TEST(BaselineTagDetector, AgreesWithTheRenderersTruthAndTheEvaluator) {
     const RenderOutput out = renderer.render(state, 500 + i);
     if (!out.tag_in_view) continue;
     ++in_view;
+    const auto t0 = std::chrono::steady_clock::now();
     const std::optional<TagObservation> det = detector.detect(out.rgb);
+    detect_seconds += std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
     if (!det) continue;
     ++detected;
     const std::optional<TagDetection> reference = evaluator.detect(out.rgb);
@@ -513,8 +516,9 @@ TEST(BaselineTagDetector, AgreesWithTheRenderersTruthAndTheEvaluator) {
   bias_u /= std::max<size_t>(errors.size(), 1), bias_v /= std::max<size_t>(errors.size(), 1);
   std::printf(
       "rendered frames: tag in view %d, detected %d, median corner error %.3f px, max %.3f px, mean offset "
-      "(%.3f, %.3f) px, max vs evaluator %.3f px\n",
-      in_view, detected, median, max_error, bias_u, bias_v, max_vs_evaluator);
+      "(%.3f, %.3f) px, max vs evaluator %.3f px, %.1f ms per detection\n",
+      in_view, detected, median, max_error, bias_u, bias_v, max_vs_evaluator,
+      1e3 * detect_seconds / std::max(in_view, 1));
   EXPECT_GE(detected, 0.9 * in_view);
   EXPECT_LT(median, 0.5);
   EXPECT_LT(max_error, 2.0);  // a wrong corner order would be tens of pixels

@@ -1,10 +1,11 @@
 #pragma once
 // The geometric baselines' OWN AprilTag measurement (ViSP's vpDetectorAprilTag + a square PnP).
 //
-// Moment-VS and the 4-point IBVS reference are allowed the tag geometry online by the paper's Table I
-// (corners, and the plane 1/Z = Ax + By + C from the marker pose), unlike WM-VS, which servos from images
-// alone. This detector is theirs; deploy/tag_detector.h is the external evaluator's measuring tool
-// (OpenCV aruco) and stays evaluation-only, so the two paths stay visibly separate.
+// These baselines are allowed the tag geometry online, unlike WM-VS: the paper's Table I lists Moment-VS with
+// online explicit features (the tag corners, and the plane 1/Z = Ax + By + C from the marker pose), and the
+// 4-point IBVS textbook reference (SPEC §9) uses the same measurement. WM-VS servos from images alone. This
+// detector is the baselines' own; deploy/tag_detector.h is the external evaluator's measuring tool (OpenCV
+// aruco) and stays evaluation-only, so the two paths stay visibly separate.
 #include <array>
 #include <memory>
 #include <optional>
