@@ -33,6 +33,36 @@ inline bool fresh_stamp(const std::filesystem::path& stamp) {
          std::filesystem::last_write_time(stamp) > std::filesystem::last_write_time("/proc/self/exe");
 }
 
+// Collects configs/collect/tiny.json into a new raw dataset at `path`.
+inline void collect_tiny_raw(const std::string& path) {
+  const train::CollectConfig cfg =
+      train::load_collect_config(std::string(WMVS_SOURCE_DIR) + "/configs/collect/tiny.json");
+  data::DatasetInfo info;
+  info.source = "simulator";
+  info.config_json = cfg.json;
+  info.planned = cfg.trajectories;
+  info.frame_rate = cfg.frame_rate;
+  info.jpeg_quality = cfg.jpeg_quality;
+  info.split = data::make_split(cfg.trajectories, cfg.split_seed);
+  auto w = data::RawDatasetWriter::create(path, info);
+  std::atomic<bool> stop{false};
+  train::collect(cfg, *w, stop, {});
+  w->close();
+}
+
+// The tiny raw dataset in <dir>/raw_fixture/raw.h5 (for trainers that read the raw file: VSNet-E2H).
+inline std::string tiny_raw_file(const std::filesystem::path& dir) {
+  namespace fs = std::filesystem;
+  const fs::path fixture = dir / "raw_fixture", stamp = fixture / "complete";
+  const std::string raw = (fixture / "raw.h5").string();
+  if (fresh_stamp(stamp)) return raw;
+  fs::remove_all(fixture);
+  fs::create_directories(fixture);
+  collect_tiny_raw(raw);
+  std::ofstream(stamp) << "ok\n";
+  return raw;
+}
+
 // The tiny feature file in <dir>/fixture/features.h5.
 inline std::string tiny_feature_file(const std::filesystem::path& dir) {
   namespace fs = std::filesystem;
@@ -42,18 +72,8 @@ inline std::string tiny_feature_file(const std::filesystem::path& dir) {
   if (fresh_stamp(stamp)) return out;
   fs::remove_all(fixture);
   fs::create_directories(fixture);
-  const train::CollectConfig cfg = train::load_collect_config(source + "/configs/collect/tiny.json");
-  data::DatasetInfo info;
-  info.source = "simulator";
-  info.config_json = cfg.json;
-  info.planned = cfg.trajectories;
-  info.frame_rate = cfg.frame_rate;
-  info.jpeg_quality = cfg.jpeg_quality;
-  info.split = data::make_split(cfg.trajectories, cfg.split_seed);
-  auto w = data::RawDatasetWriter::create(raw, info);
+  collect_tiny_raw(raw);
   std::atomic<bool> stop{false};
-  train::collect(cfg, *w, stop, {});
-  w->close();
   EXPECT_TRUE(data::label_dataset(data::load_label_config(source + "/configs/label/tiny.json"), raw, out,
                                   false, stop, {}));
   fs::rename(raw, fixture / "raw_moved_away.h5");

@@ -1,5 +1,5 @@
 // wmvs: the project's command-line tool. Subcommands: collect, data info, data import, label, label eval,
-// train, eval, eval-table, export, trials, trials-table.
+// train, eval, eval-table, export, trials, trials-table, train-vsnet.
 #include <atomic>
 #include <chrono>
 #include <csignal>
@@ -26,6 +26,7 @@
 #include "train/stage2.h"
 #include "train/stage2_eval.h"
 #include "train/trials.h"
+#include "train/vsnet_training.h"
 
 namespace {
 
@@ -64,6 +65,9 @@ const char* kUsage =
     "      evaluator and stopping supervisor (SPEC §8): Table II report, logs and figures.\n"
     "  trials-table --out table.md <run>/report.json...\n"
     "      Several trials runs (one per method) merged into one Table II.\n"
+    "  train-vsnet --config configs/baselines/vsnet.json --raw <raw>.h5 --out DIR [--resume]\n"
+    "      Train the VSNet-E2H baseline (SPEC §9) on the raw dataset's training split; weights in\n"
+    "      DIR/vsnet.safetensors, test-split pose errors in DIR/report.md / report.json.\n"
     "\n"
     "Every command takes --help.\n";
 
@@ -549,6 +553,52 @@ int cmd_trials_table(int argc, char** argv) {
   return 0;
 }
 
+int cmd_train_vsnet(int argc, char** argv) {
+  Args a = parse(argc, argv, 2, {"resume"}, {"config", "raw", "out"});
+  if (a.help) {
+    std::printf(
+        "usage: wmvs train-vsnet --config configs/baselines/vsnet.json --raw <raw>.h5 --out DIR [--resume]\n"
+        "Trains the VSNet-E2H baseline (paper §IV-B): a Siamese AlexNet-style network that regresses the\n"
+        "relative TCP pose (translation + unit quaternion) from a current and a desired image. Samples are\n"
+        "pairs of frames (i, j) of one trajectory of the raw dataset's training split, labelled\n"
+        "tool(q_i)^-1 * tool(q_j) by the RM75 forward kinematics of the logged joint states, with the tool\n"
+        "offset the dataset was collected with (never the simulator's ground truth). Frames are decoded and\n"
+        "downscaled once. Validation every epoch on the validation split with early stopping; Ctrl-C writes "
+        "a\n"
+        "checkpoint and exits 130, --resume continues it.\n"
+        "DIR (the config's \"out\" unless --out; --raw overrides data.raw) receives:\n"
+        "  vsnet.safetensors  the best validation weights with their config (what VsnetEstimator loads)\n"
+        "  report.json/.md    translation (mm) and rotation (deg) errors on the test split\n"
+        "  checkpoint.safetensors, best.safetensors, metrics.jsonl, curves.png  (the training run)\n");
+    return 0;
+  }
+  const std::string config = required(a, "config");
+  const wm::train::VsNetTrainConfig cfg = wm::train::load_vsnet_config(config);
+  wm::train::VsNetRunOptions run;
+  if (auto it = a.opts.find("raw"); it != a.opts.end()) run.raw = it->second;
+  if (auto it = a.opts.find("out"); it != a.opts.end()) run.out = it->second;
+  run.resume = a.opts.count("resume") > 0;
+  run.stop = &g_stop;
+  std::signal(SIGINT, on_signal);
+  std::signal(SIGTERM, on_signal);
+  const wm::train::VsNetRunResult r = wm::train::train_vsnet(cfg, run);
+  if (r.train.interrupted) {
+    std::fprintf(stderr, "interrupted at step %lld: continue with --resume\n", (long long)r.train.steps);
+    return 130;
+  }
+  const nlohmann::json& f = r.report["to_final"];
+  std::printf(
+      "%s: %s after %lld epochs (%lld steps) in %.0f s; weights in %s\n"
+      "test split, every frame vs the last frame (%lld pairs): translation %.1f mm, rotation %.2f deg "
+      "(mean);\n"
+      "report in %s/report.md\n",
+      config.c_str(), r.train.already_done ? "already finished" : ("stopped: " + r.train.stop_reason).c_str(),
+      (long long)r.train.epochs, (long long)r.train.steps, r.seconds, r.weights.c_str(),
+      (long long)f["pairs"].get<int64_t>(), f["translation_mm"]["mean"].get<double>(),
+      f["rotation_deg"]["mean"].get<double>(), r.run_dir.c_str());
+  return 0;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -568,6 +618,7 @@ int main(int argc, char** argv) {
     if (cmd == "export") return cmd_export(argc, argv);
     if (cmd == "trials") return cmd_trials(argc, argv);
     if (cmd == "trials-table") return cmd_trials_table(argc, argv);
+    if (cmd == "train-vsnet") return cmd_train_vsnet(argc, argv);
     std::fprintf(stderr, "wmvs: unknown command '%s'\n\n%s", cmd.c_str(), kUsage);
     return 2;
   } catch (const std::exception& e) {
