@@ -64,14 +64,6 @@ double gaussian_peak(double l, double c, double r) {
 
 }  // namespace
 
-Eigen::Matrix<double, 2, 6> point_interaction_matrix(double x, double y, double depth) {
-  const double inv_z = 1.0 / depth;
-  Eigen::Matrix<double, 2, 6> L;
-  L << -inv_z, 0, x * inv_z, x * y, -(1 + x * x), y,  //
-      0, -inv_z, y * inv_z, 1 + y * y, -x * y, -x;
-  return L;
-}
-
 DenseCorrespondenceVs::DenseCorrespondenceVs(std::unique_ptr<nn::Backbone> backbone,
                                              const Intrinsics& intrinsics, const cv::Mat& goal_rgb,
                                              const DenseCorrespondenceVsOptions& options,

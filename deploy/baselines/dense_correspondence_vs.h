@@ -25,6 +25,7 @@
 #include <opencv2/core.hpp>
 
 #include "deploy/baselines/camera_velocity.h"
+#include "deploy/baselines/point_ibvs.h"
 #include "deploy/perception/descriptor_grid.h"
 #include "deploy/perception/perception_config.h"
 #include "deploy/types.h"
@@ -73,11 +74,7 @@ struct DenseCorrespondenceCounts {
   int used = 0;        // … after the max_correspondences cut
 };
 
-// ṡ = L (v, ω) for a normalized image point (x, y) = (X/Z, Y/Z) of a static point at depth Z when the
-// camera moves with twist (v, ω) in its own frame (Ẋ = −v − ω × X):
-//   L = [ −1/Z   0    x/Z   x·y     −(1+x²)   y ]
-//       [  0   −1/Z   y/Z   1+y²    −x·y     −x ]
-Eigen::Matrix<double, 2, 6> point_interaction_matrix(double x, double y, double depth);
+// The point interaction matrix is the 4-point IBVS law's (deploy/baselines/point_ibvs.h).
 
 class DenseCorrespondenceVs {
  public:
