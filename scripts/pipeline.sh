@@ -67,7 +67,7 @@ for a in "${extra_methods[@]}"; do
     ibvs) baselines+=("ibvs=IBVS (4 points)") ;;
     vit_vs) baselines+=("vit_vs=ViT-VS-E2H") ;;
     vsnet)
-      step train_vsnet "" $wmvs train-vsnet --config configs/baselines/vsnet.json --raw "$run/raw.h5" \
+      step train_vsnet "$run/vsnet/checkpoint.safetensors" $wmvs train-vsnet --config configs/baselines/vsnet.json --raw "$run/raw.h5" \
         --out "$run/vsnet"
       baselines+=("vsnet_servo=VSNet-E2H") ;;
     *) echo "pipeline.sh: unknown method '$a'" >&2; exit 2 ;;

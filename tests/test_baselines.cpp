@@ -26,15 +26,16 @@ const JointVector kNominal = {-0.0832, 0.564, 0.1587, 1.0457, 0.9372, -0.0634, 0
 
 train::TrialsConfig easy_config() {
   train::TrialsConfig cfg = train::load_trials_config(source("configs/eval/default.json"));
-  cfg.max_duration_s = 30;
+  cfg.max_duration_s = 60;  // as the default trial set
   cfg.workers = 1;
   return cfg;
 }
 
-// Small displacements of a few joints around the workspace centre: 3–6 cm and a few degrees at the tool.
+// Small displacements of a few joints around the workspace centre: about 3 cm and a few degrees at the tool
+// (the default trial set starts 30–40 cm and 19–61° away).
 std::vector<train::TrialPair> easy_pairs() {
-  const std::vector<JointVector> offsets = {{0.04, -0.03, 0.0, 0.05, 0.0, -0.04, 0.05},
-                                            {-0.05, 0.02, 0.03, -0.03, 0.04, 0.03, -0.06}};
+  const std::vector<JointVector> offsets = {{0.08, -0.06, 0.0, 0.1, 0.0, -0.08, 0.1},
+                                            {-0.1, 0.04, 0.06, -0.06, 0.08, 0.06, -0.12}};
   std::vector<train::TrialPair> pairs;
   for (size_t k = 0; k < offsets.size(); ++k) {
     train::TrialPair p;
