@@ -5,6 +5,7 @@
 // and the command line's --help and strict config.
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <cmath>
 #include <filesystem>
 #include <fstream>
@@ -61,6 +62,15 @@ deploy::Pose direct_tool(const data::Joints& q, double mount) {
   return p;
 }
 
+// Largest entry of |a − b|, element by element (GCC 12 warns falsely on Eigen's vectorized 4×4
+// max-reduction).
+double max_abs_diff(const Eigen::Matrix4d& a, const Eigen::Matrix4d& b) {
+  double m = 0;
+  for (int r = 0; r < 4; ++r)
+    for (int c = 0; c < 4; ++c) m = std::max(m, std::abs(a(r, c) - b(r, c)));
+  return m;
+}
+
 data::Joints random_joints(Rng& rng) {
   data::Joints q;
   for (double& v : q) v = rng.uniform(-1.2, 1.2);
@@ -79,6 +89,14 @@ const TinyRun& tiny_run() {
     t.raw = wm::testing::tiny_raw_file(dir());
     t.api_dir = (dir() / "api_run").string();
     t.cli_dir = (dir() / "cli_run").string();
+    // ctest runs every test in its own process: the runs are kept while newer than this executable.
+    const fs::path stamp = dir() / "runs_complete", log = dir() / "cli_train.txt";
+    if (wm::testing::fresh_stamp(stamp)) {
+      std::ifstream(stamp) >> t.cli_code;
+      t.cli_log = wm::testing::read_file(log.string());
+      return t;
+    }
+    fs::remove_all(stamp);
     fs::remove_all(t.api_dir);
     fs::remove_all(t.cli_dir);
     train::VsNetRunOptions run;
@@ -86,7 +104,8 @@ const TinyRun& tiny_run() {
     train::train_vsnet(train::load_vsnet_config(kTinyConfig), run);
     t.cli_log = wm::testing::run_cli(
         "train-vsnet --config " + kTinyConfig + " --raw " + t.raw + " --out " + t.cli_dir, &t.cli_code,
-        (dir() / "cli_train.txt").string());
+        log.string());
+    std::ofstream(stamp) << t.cli_code << "\n";
     return t;
   }();
   return r;
@@ -189,12 +208,12 @@ TEST(VsNetLabels, RelativeToolPoseMatchesDirectForwardKinematics) {
   for (int trial = 0; trial < 20; ++trial) {
     const data::Joints a = random_joints(rng), b = random_joints(rng);
     const deploy::Pose label = train::vsnet_label(kin, a, b);
-    const Eigen::Matrix4d expect = direct_tool(a, mount).matrix().inverse() * direct_tool(b, mount).matrix();
-    EXPECT_LT((label.matrix() - expect).cwiseAbs().maxCoeff(), 1e-10) << "trial " << trial;
+    const Eigen::Matrix4d expect = (direct_tool(a, mount).inverse() * direct_tool(b, mount)).matrix();
+    EXPECT_LT(max_abs_diff(label.matrix(), expect), 1e-10) << "trial " << trial;
     // The goal pose in the current frame: current · label = goal.
-    EXPECT_LT(((kin.tool(a) * label).matrix() - kin.tool(b).matrix()).cwiseAbs().maxCoeff(), 1e-10);
+    EXPECT_LT(max_abs_diff((kin.tool(a) * label).matrix(), kin.tool(b).matrix()), 1e-10);
     const deploy::Pose same = train::vsnet_label(kin, a, a);
-    EXPECT_LT((same.matrix() - Eigen::Matrix4d::Identity()).cwiseAbs().maxCoeff(), 1e-12);
+    EXPECT_LT(max_abs_diff(same.matrix(), Eigen::Matrix4d::Identity()), 1e-12);
     const train::PoseError e = train::pose_error(same, deploy::Pose::Identity());
     EXPECT_LT(e.translation_mm, 1e-9);
     EXPECT_LT(e.rotation_deg, 1e-6);
@@ -288,7 +307,7 @@ TEST(VsNetTraining, ASeedChangesTheWeights) {
   EXPECT_EQ(res.train.stop_reason, "max_steps");
   const SafetensorsFile a = load_safetensors(api_weights()), b = load_safetensors(res.weights);
   EXPECT_NE(a.get("trunk.conv0.weight").to_vector(), b.get("trunk.conv0.weight").to_vector());
-  EXPECT_EQ(b.metadata.at("training").find("" final "") != std::string::npos, true);
+  EXPECT_EQ(nlohmann::json::parse(b.metadata.at("training"))["weights"], "final");  // no epoch finished
 }
 
 // ------------------------------------------------------------------------------------------- estimator
@@ -317,7 +336,7 @@ TEST(VsNetEstimator, LoadsTrainedWeightsAndPredictsAsTheNetwork) {
       net.forward(nn::vsnet_input({a.data()}, 24, 32), nn::vsnet_input({g.data()}, 24, 32));
   const std::vector<double> tt = o.t.to_vector(), qq = o.q.to_vector();
   const deploy::Pose direct = train::vsnet_pose(tt.data(), qq.data(), est.info().model.translation_unit);
-  EXPECT_LT((direct.matrix() - p.matrix()).cwiseAbs().maxCoeff(), 1e-6);
+  EXPECT_LT(max_abs_diff(direct.matrix(), p.matrix()), 1e-6);
 
   // Wrong images are refused with the reason.
   std::string m = message_of([&] { est.predict(cv::Mat(100, 100, CV_8UC3)); });
