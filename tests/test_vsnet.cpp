@@ -1,8 +1,9 @@
 // The VSNet-E2H baseline: the network's gradients (the project's gradcheck harness), its configuration and
 // input checks, the forward-kinematics labels and the tool offset they use, a tiny training run on the tiny
-// simulated raw dataset (the loss falls; the same seed gives the same weight bytes through the API and the
-// CLI), the estimator on what training wrote and its refusal of truncated, corrupted and mismatched files,
-// and the command line's --help and strict config.
+// simulated raw dataset (the loss falls; the same seed gives the same weight bytes through the API, the CLI
+// and a run killed mid-epoch and resumed; another seed other weights), the estimator on what training wrote
+// and its refusal of truncated, corrupted and mismatched files, and the command line's --help and strict
+// config.
 #include <gtest/gtest.h>
 
 #include <algorithm>
@@ -289,6 +290,21 @@ TEST(VsNetTraining, SameSeedSameWeightBytesThroughApiAndCli) {
                            &code, (dir() / "cli_again.txt").string());
   EXPECT_NE(code, 0);
   EXPECT_NE(log.find("--resume"), std::string::npos) << log;
+}
+
+TEST(VsNetTraining, KilledAndResumedEndsWithTheSameWeights) {
+  const TinyRun& r = tiny_run();
+  const std::string out = (dir() / "resumed_run").string();
+  fs::remove_all(out);
+  const std::string args = "train-vsnet --config " + kTinyConfig + " --raw " + r.raw + " --out " + out;
+  int code = 0;
+  std::string log =
+      wm::testing::run_cli(args, &code, (dir() / "killed.txt").string(), "WMVS_FAULT_KILL_AFTER_STEP=23 ");
+  EXPECT_EQ(code, 128 + 9) << log;  // SIGKILL right after step 23 (mid-epoch; checkpoint at step 20)
+  EXPECT_FALSE(fs::exists(out + "/vsnet.safetensors"));
+  log = wm::testing::run_cli(args + " --resume", &code, (dir() / "resumed.txt").string());
+  ASSERT_EQ(code, 0) << log;
+  wm::testing::expect_same_tensors(api_weights(), out + "/vsnet.safetensors");
 }
 
 TEST(VsNetTraining, ASeedChangesTheWeights) {
