@@ -425,6 +425,27 @@ TEST(VsNetEstimator, RefusesTruncatedCorruptedAndMismatchedFiles) {
 
 // ------------------------------------------------------------------------------------------ the command
 
+TEST(VsNetCli, ConfigErrorsNameTheFileAndTheKey) {
+  auto refusal = [&](const std::string& name, const std::string& patch) {
+    const std::string p = (dir() / name).string();
+    std::ofstream(p) << R"({"base": ")" << kTinyConfig << "\", " << patch << "}";
+    const std::string m = message_of([&] { train::load_vsnet_config(p); });
+    EXPECT_NE(m.find(p), std::string::npos) << m;
+    return m;
+  };
+  EXPECT_NE(refusal("even.json", R"("model": {"kernels": [4, 3]})").find("model.kernels"), std::string::npos);
+  EXPECT_NE(refusal("length.json", R"("model": {"strides": [2]})").find("model.channels"), std::string::npos);
+  EXPECT_NE(refusal("pool.json", R"("model": {"pool": [9, 9]})").find("model.pool"), std::string::npos);
+  EXPECT_NE(refusal("lambda.json", R"("loss": {"lambda_q": -1})").find("loss.lambda_q"), std::string::npos);
+  EXPECT_NE(
+      refusal("typo.json", R"("pairs": {"frames_per_trajectroy": 3})").find("pairs.frames_per_trajectroy"),
+      std::string::npos);
+  const train::VsNetTrainConfig c = train::load_vsnet_config(kTinyConfig);
+  EXPECT_EQ(c.model.image_width, 32);
+  EXPECT_EQ(c.model.translation_unit, 0.1);  // from the base config
+  EXPECT_FALSE(c.identity.contains("out"));
+}
+
 TEST(VsNetCli, HelpAndStrictConfig) {
   int code = -1;
   std::string out = wm::testing::run_cli("train-vsnet --help", &code, (dir() / "help.txt").string());

@@ -64,9 +64,15 @@ nn::VsNetConfig read_vsnet_model(ConfigReader& r) {
   try {
     c.validate();
   } catch (const std::invalid_argument& e) {
-    r.fail(
-        c.channels.size() != c.kernels.size() || c.channels.size() != c.strides.size() ? "channels" : "pool",
-        e.what());
+    // Name the key the check is about (VsNetConfig::validate's messages start with the field).
+    const std::string what = e.what();
+    const char* key = "pool";
+    for (const char* k : {"kernels[", "strides[", "channels", "image size"})
+      if (what.find(k) != std::string::npos) {
+        key = k[0] == 'k' ? "kernels" : k[0] == 's' ? "strides" : k[0] == 'c' ? "channels" : "image_width";
+        break;
+      }
+    r.fail(key, what);
   }
   r.finish();
   return c;
