@@ -274,6 +274,9 @@ TEST(VsNetTraining, TinyRunLowersTheLossAndWritesWeightsAndReport) {
   EXPECT_GT(rep["grid"]["pairs"].get<int64_t>(), 0);
   EXPECT_TRUE(std::isfinite(rep["to_final"]["translation_mm"]["mean"].get<double>()));
   EXPECT_GT(rep["to_final"]["identity_translation_mm"]["mean"].get<double>(), 1.0);
+  // The simulated dataset has ground truth: the recorded goal images are evaluated too (never trained on).
+  ASSERT_TRUE(rep.contains("to_goal_image"));
+  EXPECT_EQ(rep["to_goal_image"]["pairs"].get<int64_t>(), rep["to_final"]["pairs"].get<int64_t>() + 2);
   EXPECT_NE(wm::testing::read_file((d / "report.md").string()).find("| to_final |"), std::string::npos);
 }
 

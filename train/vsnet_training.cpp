@@ -367,6 +367,48 @@ void evaluate_pairs(const nn::VsNet& net, const FrameSet& set, PairSet which, in
   }
 }
 
+// Evaluation only, never a loss: every frame against the trajectory's recorded goal image, labelled with
+// the simulator's goal joint state from the evaluation-only ground-truth group. This is the pairing the
+// runtime sees (the goal image captured after settling at the goal). False when a trajectory has no
+// ground truth (an imported real-robot dataset).
+bool evaluate_to_goal_image(const nn::VsNet& net, const data::RawDatasetReader& reader, const FrameSet& set,
+                            const deploy::RM75Kinematics& kin, const VsNetLossConfig& loss, Stats& st) {
+  for (const CachedTrajectory& t : set.trajectories)
+    if (!reader.has_ground_truth(t.index)) return false;
+  NoGradGuard no_grad;
+  const double unit = net.cfg.translation_unit;
+  data::ReadOptions options;
+  options.images = true, options.ground_truth = true, options.ground_truth_images = false;
+  for (const CachedTrajectory& t : set.trajectories) {
+    const int64_t T = t.frames();
+    if (T == 0) continue;
+    const data::TrajectoryRecord r = reader.read(t.index, options);
+    const deploy::Pose goal = kin.tool(r.ground_truth->goal_q);
+    const std::vector<uint8_t> g = vsnet_downscale(r.goal_rgb, set.width, set.height);
+    std::vector<int64_t> frames(static_cast<size_t>(T));
+    std::iota(frames.begin(), frames.end(), int64_t(0));
+    const Tensor F = concat({frame_features(net, set, t, frames),
+                             net.features(nn::vsnet_input({g.data()}, set.height, set.width))},
+                            0);  // (T+1,F): the frames, then the goal image
+    PairBatch b;
+    for (int64_t a = 0; a < T; ++a) add_pair(b, a, T, t.tool[size_t(a)].inverse() * goal, unit);
+    const nn::VsNetOutput o =
+        net.head(index_select(F, 0, Index(b.current)), index_select(F, 0, Index(b.goal)));
+    const LossTerms l = pair_loss(o, b, loss);
+    st.loss_t += l.translation.item() * double(T), st.loss_q += l.rotation.item() * double(T);
+    st.pairs += T;
+    const std::vector<double> pt = o.t.to_vector(), pq = o.q.to_vector();
+    for (int64_t p = 0; p < T; ++p) {
+      const PoseError e =
+          pose_error(vsnet_pose(&pt[size_t(3 * p)], &pq[size_t(4 * p)], unit), b.poses[size_t(p)]);
+      const PoseError id = pose_error(deploy::Pose::Identity(), b.poses[size_t(p)]);
+      st.t_mm.push_back(e.translation_mm), st.r_deg.push_back(e.rotation_deg);
+      st.id_t_mm.push_back(id.translation_mm), st.id_r_deg.push_back(id.rotation_deg);
+    }
+  }
+  return true;
+}
+
 nlohmann::json stats_json(const Stats& s) {
   return {{"pairs", s.pairs},
           {"loss_translation", s.pairs ? s.loss_t / double(s.pairs) : 0.0},
@@ -466,7 +508,8 @@ std::string report_markdown(const nlohmann::json& r) {
       "of predicting no motion (the size of the labels).\n\n"
       "| pairs | n | translation mm (mean / median / p90) | rotation deg (mean / median / p90) | identity "
       "translation mm (mean) | identity rotation deg (mean) |\n|---|---|---|---|---|---|\n";
-  for (const char* key : {"to_final", "grid"}) {
+  for (const char* key : {"to_final", "grid", "to_goal_image"}) {
+    if (!r.contains(key)) continue;
     const nlohmann::json& s = r[key];
     std::snprintf(line, sizeof line,
                   "| %s | %lld | %.1f / %.1f / %.1f | %.2f / %.2f / %.2f | %.1f | %.2f |\n", key,
@@ -480,7 +523,13 @@ std::string report_markdown(const nlohmann::json& r) {
   md +=
       "\n`to_final`: every frame i against the trajectory's last frame j (the runtime case: a current image "
       "against an image near the goal). `grid`: every ordered pair of " +
-      std::to_string(r["eval_frames"].get<int64_t>()) + " evenly spaced frames.\n\n";
+      std::to_string(r["eval_frames"].get<int64_t>()) + " evenly spaced frames." +
+      (r.contains("to_goal_image")
+           ? " `to_goal_image` (evaluation only): every frame against the trajectory's recorded goal image, "
+             "labelled with the simulator's goal joint state from the ground-truth group, which no training "
+             "loss sees."
+           : "") +
+      "\n\n";
   const nlohmann::json& t = r["training"];
   std::snprintf(
       line, sizeof line,
@@ -603,6 +652,8 @@ VsNetRunResult train_vsnet(const VsNetTrainConfig& cfg, const VsNetRunOptions& r
   Stats to_final, grid;
   evaluate_pairs(net, test, PairSet::kToFinal, cfg.pairs.eval_frames, cfg.loss, to_final);
   evaluate_pairs(net, test, PairSet::kGrid, cfg.pairs.eval_frames, cfg.loss, grid);
+  Stats to_goal;
+  const bool with_goal = evaluate_to_goal_image(net, *reader, test, kin, cfg.loss, to_goal);
   result.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   nlohmann::json report = {{"split", "test"},
                            {"trajectories", int64_t(test.trajectories.size())},
@@ -614,6 +665,7 @@ VsNetRunResult train_vsnet(const VsNetTrainConfig& cfg, const VsNetRunOptions& r
                            {"grid", stats_json(grid)},
                            {"training", w.training},
                            {"seconds", result.seconds}};
+  if (with_goal) report["to_goal_image"] = stats_json(to_goal);
   write_text_atomic((fs::path(o.run_dir) / "report.json").string(), report.dump(2) + "\n");
   write_text_atomic((fs::path(o.run_dir) / "report.md").string(), report_markdown(report));
   result.report = report;

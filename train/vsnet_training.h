@@ -15,7 +15,9 @@
 // The loop (AdamW, warm-up + cosine schedule, clipping, validation every epoch on the validation split with
 // early stopping, resumable checkpoints, metrics.jsonl) is train/trainer.h's. When it ends, the best
 // validation weights are written to DIR/vsnet.safetensors (train/vsnet_estimator.h's format) and evaluated
-// on the test split: DIR/report.json and DIR/report.md.
+// on the test split: DIR/report.json and DIR/report.md (frame pairs labelled from the logged joints; where
+// the dataset has ground truth, also every frame against the recorded goal image, labelled with the
+// evaluation-only goal_q: a measurement, never a loss).
 #include <atomic>
 #include <optional>
 #include <string>
