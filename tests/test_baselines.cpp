@@ -31,11 +31,11 @@ train::TrialsConfig easy_config() {
   return cfg;
 }
 
-// Small displacements of a few joints around the workspace centre: about 3 cm and a few degrees at the tool
+// Small displacements of a few joints around the workspace centre: 4–5 cm and a few degrees at the tool, E_corner about 50 px
 // (the default trial set starts 30–40 cm and 19–61° away).
 std::vector<train::TrialPair> easy_pairs() {
-  const std::vector<JointVector> offsets = {{0.08, -0.06, 0.0, 0.1, 0.0, -0.08, 0.1},
-                                            {-0.1, 0.04, 0.06, -0.06, 0.08, 0.06, -0.12}};
+  const std::vector<JointVector> offsets = {{0.128, -0.096, 0.0, 0.16, 0.0, -0.128, 0.16},
+                                            {-0.16, 0.064, 0.096, -0.096, 0.128, 0.096, -0.192}};
   std::vector<train::TrialPair> pairs;
   for (size_t k = 0; k < offsets.size(); ++k) {
     train::TrialPair p;
