@@ -7,6 +7,7 @@
 #include <stdexcept>
 
 #include "core/config.h"
+#include "core/fnv1a.h"
 #include "deploy/baselines/point_ibvs.h"
 #include "deploy/baselines/tag_features.h"
 #include "deploy/runtime/eye_to_hand.h"
@@ -136,15 +137,21 @@ class VsnetController final : public ForwardingController {
 class BaselineMethod final : public TrialMethod {
  public:
   explicit BaselineMethod(BaselineConfig cfg) : cfg_(std::move(cfg)) {
+    // What ran, in a line: the method and a digest of its settings (the whole config is in report.json);
+    // for vsnet also a digest of the weights file, which must load before any trial runs.
+    Fnv1a64 config;
+    const std::string text = cfg_.json.dump();
+    config.add(text.data(), text.size());
+    identity_ = cfg_.method + " config fnv1a64:" + config.hex();
     if (cfg_.method == "vsnet") {
-      // Fail before any trial runs: the file must load (and its identity goes into the report).
       const VsnetEstimator e = VsnetEstimator::load(cfg_.weights);
-      weights_note_ = " weights " + cfg_.weights;
+      Fnv1a64 weights;
+      const std::string bytes = read_text(cfg_.weights);
+      weights.add(bytes.data(), bytes.size());
+      identity_ += ", weights fnv1a64:" + weights.hex();
     }
   }
-  std::string identity() const override {
-    return "baseline " + cfg_.method + weights_note_ + " config " + cfg_.json.dump();
-  }
+  std::string identity() const override { return identity_; }
   TrialSetup prepare(deploy::SimRig& rig, const TrialPair& pair, const TrialsConfig& cfg) const override {
     TrialSetup s;
     cv::Mat goal_depth;
@@ -164,7 +171,7 @@ class BaselineMethod final : public TrialMethod {
 
  private:
   BaselineConfig cfg_;
-  std::string weights_note_;
+  std::string identity_;
 };
 
 }  // namespace

@@ -716,6 +716,7 @@ std::string write_trials_report(const TrialsConfig& cfg, const TrialsRun& run, c
                                  {"model_checksum", run.model_checksum},
                                  {"config_path", run.config_path},
                                  {"config", cfg.json},
+                                 {"method_config", run.method_config},
                                  {"planned", run.planned},
                                  {"completed", int64_t(run.results.size())},
                                  {"interrupted", run.interrupted},

@@ -129,6 +129,7 @@ nlohmann::json trial_summary_json(const TrialResult& result);
 
 struct TrialsRun {
   std::string method, model_path, model_checksum, config_path;
+  nlohmann::json method_config;  // a baseline's config as read (null for a model file)
   int64_t planned = 0;
   bool interrupted = false;
   std::vector<TrialResult> results;  // completed trials, in order

@@ -19,13 +19,13 @@
 #include "data/label_eval.h"
 #include "data/labeler.h"
 #include "data/raw_dataset.h"
+#include "train/baseline_methods.h"
 #include "train/collect.h"
 #include "train/export.h"
 #include "train/plot.h"
 #include "train/stage1.h"
 #include "train/stage2.h"
 #include "train/stage2_eval.h"
-#include "train/baseline_methods.h"
 #include "train/trials.h"
 #include "train/vsnet_training.h"
 
@@ -537,6 +537,7 @@ int cmd_trials(int argc, char** argv) {
     if (a.opts.count("weights")) b.weights = a.opts["weights"];
     run.method = a.opts.count("method") ? a.opts["method"] : wm::train::baseline_display_name(b.method);
     run.model_path = b.method == "vsnet" ? b.weights : a.opts["baseline"];
+    run.method_config = b.json;
     method = wm::train::make_baseline_method(b);
   } else {
     run.model_path = a.opts["model"];
