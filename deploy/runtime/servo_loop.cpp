@@ -174,7 +174,8 @@ bool ServoLoop::control_cycle(double now, ServoOutcome& out, const Observer& obs
     // The keyframe interval and the joint displacement are timed on the loop clock, where q was read.
     u = &controller_.update(frame_, state.q, now);
   } catch (const std::exception& e) {
-    return stop(StopCause::kNoFrame, std::string("perception failed: ") + e.what());
+    return stop(StopCause::kNoFrame,
+                std::string(controller_.name()) + " could not process the frame: " + e.what());
   }
   const double update_ms = ms_since(t0);
   r.perception_ms = u->perception_ms;
