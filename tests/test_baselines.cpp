@@ -9,6 +9,11 @@
 #include <cmath>
 #include <string>
 
+#include <filesystem>
+
+#include <nlohmann/json.hpp>
+
+#include "cli_util.h"
 #include "deploy/baselines/relative_pose_controller.h"
 #include "deploy/runtime/servo_loop.h"
 #include "deploy/sim/sim_rig.h"
@@ -31,8 +36,8 @@ train::TrialsConfig easy_config() {
   return cfg;
 }
 
-// Small displacements of a few joints around the workspace centre: 4–5 cm and a few degrees at the tool, E_corner about 50 px
-// (the default trial set starts 30–40 cm and 19–61° away).
+// Small displacements of a few joints around the workspace centre: 4–5 cm and a few degrees at the tool,
+// E_corner about 50 px (the default trial set starts 30–40 cm and 19–61° away).
 std::vector<train::TrialPair> easy_pairs() {
   const std::vector<JointVector> offsets = {{0.128, -0.096, 0.0, 0.16, 0.0, -0.128, 0.16},
                                             {-0.16, 0.064, 0.096, -0.096, 0.128, 0.096, -0.192}};
@@ -165,4 +170,37 @@ TEST(Baselines, ConfigsAreParsedStrictly) {
   fails_naming(R"({"method": "moment-vs", "bounds": {"max_linear_m_s": 0}})", "max_linear_m_s");
   // A vsnet baseline without weights is refused before any trial runs.
   EXPECT_THROW(train::make_baseline_method(parse(R"({"method": "vsnet"})")), std::invalid_argument);
+}
+
+TEST(Baselines, TrialsCommandRunsABaselineAndRefusesBadArguments) {
+  namespace fs = std::filesystem;
+  const fs::path dir = fs::temp_directory_path() / "wmvs_test_baselines";
+  fs::remove_all(dir);
+  fs::create_directories(dir);
+  const std::string log = (dir / "log.txt").string();
+  const std::string tiny = source("configs/eval/tiny.json");
+  int code = 0;
+  std::string out =
+      wm::testing::run_cli("trials --config " + tiny + " --baseline " +
+                               source("configs/baselines/ibvs.json") + " --out " + (dir / "ibvs").string(),
+                           &code, log);
+  ASSERT_EQ(code, 0) << out;
+  const nlohmann::json report =
+      nlohmann::json::parse(wm::testing::read_file((dir / "ibvs/report.json").string()));
+  EXPECT_EQ(report.at("method"), "IBVS (4 points)");
+  EXPECT_EQ(report.at("method_config").at("method"), "ibvs");
+  EXPECT_EQ(report.at("completed"), 2);
+  EXPECT_NE(report.at("model_checksum").get<std::string>().find("ibvs config fnv1a64:"), std::string::npos);
+
+  out = wm::testing::run_cli("trials --config " + tiny + " --baseline " +
+                                 source("configs/baselines/ibvs.json") + " --model some.wmvs",
+                             &code, log);
+  EXPECT_NE(code, 0);
+  EXPECT_NE(out.find("exactly one of --model and --baseline"), std::string::npos) << out;
+  out = wm::testing::run_cli("trials --config " + tiny + " --baseline " +
+                                 source("configs/baselines/vsnet_servo.json") + " --weights " +
+                                 (dir / "missing.safetensors").string(),
+                             &code, log);
+  EXPECT_NE(code, 0);
+  EXPECT_NE(out.find("missing.safetensors"), std::string::npos) << out;
 }
