@@ -79,12 +79,27 @@ void gemm_portable(const Problem<T>& p, int threads) {
 }
 #endif
 
+// The fused row sums done outside the back end's loop nest, on one thread: the K == 0 and N == 0 cases,
+// and every product of the portable back end.
+template <class T>
+void fusion_after(const Problem<T>& p) {
+  if (p.fusion == nullptr) return;
+  if (T* sums = p.a_row_sums) {
+    for (int64_t i = 0; i < p.M; ++i) {
+      T s = p.fusion->a_row_sums_fresh ? T(0) : sums[i];
+      for (int64_t k = 0; k < p.K; ++k) s += p.A[i * p.rs_a + k * p.cs_a];
+      sums[i] = s;
+    }
+  }
+}
+
 // Single product on up to `max_threads` threads.
 template <class T>
 void gemm_one(Problem<T> p, int max_threads) {
   if (p.M <= 0 || p.N <= 0) return;
   if (p.K <= 0 || p.alpha == T(0)) {
     scale_c(p.M, p.N, p.beta, p.C, p.rs_c, p.cs_c);
+    if (p.K <= 0) fusion_after(p);  // alpha == 0 never comes with a fusion (gemm_fused has alpha 1)
     return;
   }
   // Strides of a dimension of extent 1 are never used; make them unit so the fast packing paths apply.
@@ -105,7 +120,22 @@ void gemm_one(Problem<T> p, int max_threads) {
   detail::gemm_avx512(p, threads);
 #else
   gemm_portable(p, threads);
+  fusion_after(p);
 #endif
+}
+
+template <class T>
+void gemm_fused_impl(int64_t M, int64_t N, int64_t K, const T* A, int64_t rs_a, int64_t cs_a, const T* B,
+                     int64_t rs_b, int64_t cs_b, T beta, T* C, int64_t rs_c, const GemmFusion<T>& fusion) {
+  Problem<T> p{M, N, K, T(1), A, rs_a, cs_a, B, rs_b, cs_b, beta, C, rs_c, 1};
+  p.fusion = &fusion;
+  p.a_row_sums = fusion.a_row_sums;
+  if (M <= 0) return;
+  if (N <= 0) {  // no C, but the row sums are still asked for
+    fusion_after(p);
+    return;
+  }
+  gemm_one(p, available_threads());
 }
 
 template <class T>
@@ -154,6 +184,17 @@ void sgemm_batched(int64_t batch, int64_t M, int64_t N, int64_t K, float alpha, 
                    int64_t stride_b, float beta, float* C, int64_t rs_c, int64_t cs_c, int64_t stride_c) {
   gemm_batched_impl(batch, M, N, K, alpha, A, rs_a, cs_a, stride_a, B, rs_b, cs_b, stride_b, beta, C, rs_c,
                     cs_c, stride_c);
+}
+
+void sgemm_fused(int64_t M, int64_t N, int64_t K, const float* A, int64_t rs_a, int64_t cs_a, const float* B,
+                 int64_t rs_b, int64_t cs_b, float beta, float* C, int64_t rs_c, const GemmFusion<float>& fusion) {
+  gemm_fused_impl(M, N, K, A, rs_a, cs_a, B, rs_b, cs_b, beta, C, rs_c, fusion);
+}
+
+void dgemm_fused(int64_t M, int64_t N, int64_t K, const double* A, int64_t rs_a, int64_t cs_a, const double* B,
+                 int64_t rs_b, int64_t cs_b, double beta, double* C, int64_t rs_c,
+                 const GemmFusion<double>& fusion) {
+  gemm_fused_impl(M, N, K, A, rs_a, cs_a, B, rs_b, cs_b, beta, C, rs_c, fusion);
 }
 
 void dgemm_batched(int64_t batch, int64_t M, int64_t N, int64_t K, double alpha, const double* A,

@@ -52,6 +52,34 @@ void gemm(int64_t M, int64_t N, int64_t K, std::type_identity_t<T> alpha, const 
   }
 }
 
+// Work fused into one product that would otherwise take another pass over A (and another parallel region).
+template <class T>
+struct GemmFusion {
+  // When set: a_row_sums[i] += sum over k of A(i,k), k ascending one addition at a time (the order of a
+  // plain loop over k), read from the packed panels. `a_row_sums_fresh` starts the sums at zero instead.
+  T* a_row_sums = nullptr;
+  bool a_row_sums_fresh = false;
+};
+
+// C (M,N) = A·B + beta * C with C row-major (cs_c == 1), plus the extras in `fusion`. Same determinism and
+// threading as gemm(); the product's bits equal gemm(..., alpha = 1, ...)'s.
+void sgemm_fused(int64_t M, int64_t N, int64_t K, const float* A, int64_t rs_a, int64_t cs_a, const float* B,
+                 int64_t rs_b, int64_t cs_b, float beta, float* C, int64_t rs_c, const GemmFusion<float>& fusion);
+void dgemm_fused(int64_t M, int64_t N, int64_t K, const double* A, int64_t rs_a, int64_t cs_a, const double* B,
+                 int64_t rs_b, int64_t cs_b, double beta, double* C, int64_t rs_c,
+                 const GemmFusion<double>& fusion);
+
+template <class T>
+void gemm_fused(int64_t M, int64_t N, int64_t K, const T* A, int64_t rs_a, int64_t cs_a, const T* B, int64_t rs_b,
+                int64_t cs_b, std::type_identity_t<T> beta, T* C, int64_t rs_c, const GemmFusion<T>& fusion) {
+  static_assert(std::is_same_v<T, float> || std::is_same_v<T, double>, "gemm supports float and double");
+  if constexpr (std::is_same_v<T, float>) {
+    sgemm_fused(M, N, K, A, rs_a, cs_a, B, rs_b, cs_b, beta, C, rs_c, fusion);
+  } else {
+    dgemm_fused(M, N, K, A, rs_a, cs_a, B, rs_b, cs_b, beta, C, rs_c, fusion);
+  }
+}
+
 template <class T>
 void gemm_batched(int64_t batch, int64_t M, int64_t N, int64_t K, std::type_identity_t<T> alpha, const T* A,
                   int64_t rs_a, int64_t cs_a, int64_t stride_a, const T* B, int64_t rs_b, int64_t cs_b,

@@ -6,7 +6,8 @@
 //     for pc in K step KC
 //       pack B[pc:pc+KC, jc:jc+NC] -> Bp     NR-wide micro-panels, k-major
 //       for ic in M step MC                  A block (MC,KC) lives in L2
-//         pack A[ic:ic+MC, pc:pc+KC] -> Ap   MR-tall micro-panels, k-major
+//         pack A[ic:ic+MC, pc:pc+KC] -> Ap   MR-tall micro-panels, k-major (row-major fp32 A is read in
+//                                            place instead, see reads_a_directly)
 //         for jr in NC step NR               B micro-panel (KC,NR) stays in L1/L2 across the ir loop
 //           for ir in MC step MR             A micro-panel streams from L2
 //             micro_kernel: C[ir:ir+MR, jr:jr+NR] (+)= Ap_ir · Bp_jr   (MR x NR tile held in registers)
@@ -74,6 +75,7 @@ struct Simd<float> {
   static void mask_storeu(float* p, Mask m, Reg v) { _mm512_mask_storeu_ps(p, m, v); }
   static Reg fmadd(Reg a, Reg b, Reg c) { return _mm512_fmadd_ps(a, b, c); }
   static Reg mul(Reg a, Reg b) { return _mm512_mul_ps(a, b); }
+  static Reg add(Reg a, Reg b) { return _mm512_add_ps(a, b); }
 };
 
 template <>
@@ -91,6 +93,7 @@ struct Simd<double> {
   static void mask_storeu(double* p, Mask m, Reg v) { _mm512_mask_storeu_pd(p, m, v); }
   static Reg fmadd(Reg a, Reg b, Reg c) { return _mm512_fmadd_pd(a, b, c); }
   static Reg mul(Reg a, Reg b) { return _mm512_mul_pd(a, b); }
+  static Reg add(Reg a, Reg b) { return _mm512_add_pd(a, b); }
 };
 
 // Mask selecting the first n lanes (n clamped to [0, kLanes]).
@@ -306,6 +309,32 @@ void pack_A_block(T* ap, const T* a, int64_t mc, int64_t kc, int64_t rs_a, int64
   }
 }
 
+// sums[i] += sum over k of A(i,k) for the mc rows of a packed A block (kc, k ascending, one add per k: the
+// order of a plain loop, so a bias gradient computed here equals the column-sum loop it replaces bit for
+// bit). The panels were just packed and are still in L1/L2.
+template <class T>
+void add_packed_row_sums(const T* ap, int64_t mc, int64_t kc, T* sums) {
+  using S = Simd<T>;
+  using P = Params<T>;
+  constexpr int L = S::kLanes;
+  constexpr int kVecs = P::kMRPack / L;
+  for (int64_t p = 0; p * P::kMR < mc; ++p) {
+    const int mr = int(std::min<int64_t>(P::kMR, mc - p * P::kMR));
+    const T* panel = ap + p * kc * P::kMRPack;
+    T* out = sums + p * P::kMR;
+    typename S::Mask m[kVecs];
+    typename S::Reg acc[kVecs];
+    for (int v = 0; v < kVecs; ++v) {
+      m[v] = first_lanes<T>(mr - v * L);
+      acc[v] = S::maskz_loadu(m[v], out + v * L);
+    }
+    for (int64_t k = 0; k < kc; ++k) {
+      for (int v = 0; v < kVecs; ++v) acc[v] = S::add(acc[v], S::load(panel + k * P::kMRPack + v * L));
+    }
+    for (int v = 0; v < kVecs; ++v) S::mask_storeu(out + v * L, m[v], acc[v]);
+  }
+}
+
 // B block (kc,nc) at `b` -> ceil(nc/kNR) consecutive B micro-panels.
 template <class T>
 void pack_B_block(T* bp, const T* b, int64_t kc, int64_t nc, int64_t rs_b, int64_t cs_b) {
@@ -324,9 +353,11 @@ void pack_B_block(T* bp, const T* b, int64_t kc, int64_t nc, int64_t rs_b, int64
 // MR < kMR and NV < kNV are the edge variants; each C element is accumulated in the same order (k
 // ascending, one FMA per k) in every variant, so edge tiles round exactly like interior ones.
 
-template <class T, int MR, int NV>
-void micro_kernel(int64_t kc, const T* __restrict a, const T* __restrict b, T alpha, T beta, T* __restrict c,
-                  int64_t rs_c, int64_t cs_c, int nr) {
+// kDirectA: A is read in place instead of from a packed panel, A(i,k) = a[i*rs_a + k] (row-major A, whose
+// transposing pack would cost more than the broadcasts from 14 row streams do).
+template <class T, int MR, int NV, bool kDirectA>
+void micro_kernel(int64_t kc, const T* __restrict a, int64_t rs_a, const T* __restrict b, T alpha, T beta,
+                  T* __restrict c, int64_t rs_c, int64_t cs_c, int nr) {
   using S = Simd<T>;
   using P = Params<T>;
   using Reg = typename S::Reg;
@@ -354,11 +385,11 @@ void micro_kernel(int64_t kc, const T* __restrict a, const T* __restrict b, T al
     for (int v = 0; v < NV; ++v) bv[v] = S::load(b + v * L);
 #pragma GCC unroll 16
     for (int i = 0; i < MR; ++i) {
-      Reg ai = S::set1(a[i]);
+      Reg ai = S::set1(kDirectA ? a[i * rs_a] : a[i]);
 #pragma GCC unroll 4
       for (int v = 0; v < NV; ++v) acc[i][v] = S::fmadd(ai, bv[v], acc[i][v]);
     }
-    a += P::kMRPack;
+    a += kDirectA ? 1 : P::kMRPack;
     b += P::kNR;
   }
 
@@ -415,17 +446,17 @@ void micro_kernel(int64_t kc, const T* __restrict a, const T* __restrict b, T al
 }
 
 template <class T>
-using KernelFn = void (*)(int64_t, const T*, const T*, T, T, T*, int64_t, int64_t, int);
+using KernelFn = void (*)(int64_t, const T*, int64_t, const T*, T, T, T*, int64_t, int64_t, int);
 
-// kernel_table<T>[mr - 1][nv - 1] computes an (mr, <= nv * kLanes) tile.
-template <class T, size_t... I>
+// kernel_table<T, D>[mr - 1][nv - 1] computes an (mr, <= nv * kLanes) tile.
+template <class T, bool D, size_t... I>
 constexpr std::array<std::array<KernelFn<T>, 2>, sizeof...(I)> make_kernel_table(std::index_sequence<I...>) {
   static_assert(Params<T>::kNV == 2);
-  return {{{&micro_kernel<T, int(I) + 1, 1>, &micro_kernel<T, int(I) + 1, 2>}...}};
+  return {{{&micro_kernel<T, int(I) + 1, 1, D>, &micro_kernel<T, int(I) + 1, 2, D>}...}};
 }
 
-template <class T>
-constexpr auto kernel_table = make_kernel_table<T>(std::make_index_sequence<Params<T>::kMR>{});
+template <class T, bool D>
+constexpr auto kernel_table = make_kernel_table<T, D>(std::make_index_sequence<Params<T>::kMR>{});
 
 // ---------------------------------------------------------------------------------------------------------
 // Macro-kernel: C block (mc, nc) (+)= alpha * Ap·Bp over the packed blocks.
@@ -433,9 +464,10 @@ constexpr auto kernel_table = make_kernel_table<T>(std::make_index_sequence<Para
 //   Bp: packed B block, ceil(nc/kNR) micro-panels of (kc, kNR).
 // jr outside ir: one B micro-panel stays in L1 while all A micro-panels of the block stream past it.
 
+// direct_rs_a > 0: ap is A itself (row-major, that row stride), not a packed block.
 template <class T>
-void macro_kernel(const T* ap, const T* bp, int64_t mc, int64_t nc, int64_t kc, T alpha, T beta, T* c,
-                  int64_t rs_c, int64_t cs_c) {
+void macro_kernel(const T* ap, int64_t direct_rs_a, const T* bp, int64_t mc, int64_t nc, int64_t kc, T alpha,
+                  T beta, T* c, int64_t rs_c, int64_t cs_c) {
   using P = Params<T>;
   constexpr int L = Simd<T>::kLanes;
   for (int64_t jr = 0; jr * P::kNR < nc; ++jr) {
@@ -444,10 +476,27 @@ void macro_kernel(const T* ap, const T* bp, int64_t mc, int64_t nc, int64_t kc, 
     const T* b = bp + jr * kc * P::kNR;
     for (int64_t ir = 0; ir * P::kMR < mc; ++ir) {
       const int mr = int(std::min<int64_t>(P::kMR, mc - ir * P::kMR));
-      kernel_table<T>[mr - 1][nv - 1](kc, ap + ir * kc * P::kMRPack, b, alpha, beta,
-                                      c + ir * P::kMR * rs_c + jr * P::kNR * cs_c, rs_c, cs_c, nr);
+      T* tile = c + ir * P::kMR * rs_c + jr * P::kNR * cs_c;
+      if (direct_rs_a > 0) {
+        kernel_table<T, true>[mr - 1][nv - 1](kc, ap + ir * P::kMR * direct_rs_a, direct_rs_a, b, alpha, beta, tile,
+                                              rs_c, cs_c, nr);
+      } else {
+        kernel_table<T, false>[mr - 1][nv - 1](kc, ap + ir * kc * P::kMRPack, 0, b, alpha, beta, tile, rs_c, cs_c,
+                                               nr);
+      }
     }
   }
+}
+
+// Row-major fp32 A is read in place (see micro_kernel) instead of packed: 3-8 % faster on the Transformer's
+// products, 20-30 % on attention's small batched ones. Not when the row stride is a multiple of 4 KB: the 14
+// rows' lines then fall into one L1 set (64 sets of 64 B) and evict each other (1024³ ran 40 % slower).
+// Row sums, when asked for, are taken while packing, so such products pack as before.
+template <class T>
+bool reads_a_directly(const Problem<T>& p) {
+  const bool sums_rows = p.fusion != nullptr && p.fusion->a_row_sums != nullptr;
+  const bool aliasing_rows = (p.rs_a * int64_t(sizeof(T))) % 4096 == 0;
+  return std::is_same_v<T, float> && p.cs_a == 1 && p.rs_a > 0 && !aliasing_rows && !sums_rows;
 }
 
 // ---------------------------------------------------------------------------------------------------------
@@ -464,6 +513,8 @@ void gemm_serial(const Problem<T>& p, int64_t kc_block) {
   const int64_t a_elems = round_up(kc_block * ceil_div(bl.mc, P::kMR) * P::kMRPack, 64);
   T* bp = static_cast<T*>(tls_workspace.get(sizeof(T) * size_t(b_elems + a_elems)));
   T* ap = bp + b_elems;
+  if (p.a_row_sums && p.fusion->a_row_sums_fresh) std::fill(p.a_row_sums, p.a_row_sums + p.M, T(0));
+  const bool direct_a = reads_a_directly(p);
 
   for (int64_t jc = 0; jc < p.N; jc += bl.nc) {
     const int64_t nc = std::min(bl.nc, p.N - jc);
@@ -474,8 +525,14 @@ void gemm_serial(const Problem<T>& p, int64_t kc_block) {
       pack_B_block(bp, p.B + pc * p.rs_b + jc * p.cs_b, kc, nc, p.rs_b, p.cs_b);
       for (int64_t ic = 0; ic < p.M; ic += bl.mc) {
         const int64_t mc = std::min(bl.mc, p.M - ic);
-        pack_A_block(ap, p.A + ic * p.rs_a + pc * p.cs_a, mc, kc, p.rs_a, p.cs_a);
-        macro_kernel(ap, bp, mc, nc, kc, p.alpha, beta, p.C + ic * p.rs_c + jc * p.cs_c, p.rs_c, p.cs_c);
+        const T* a_block = p.A + ic * p.rs_a + pc * p.cs_a;
+        if (!direct_a) {
+          pack_A_block(ap, a_block, mc, kc, p.rs_a, p.cs_a);
+          // A is packed again for every jc block; its rows are summed on the first only.
+          if (p.a_row_sums && jc == 0) add_packed_row_sums(ap, mc, kc, p.a_row_sums + ic);
+        }
+        macro_kernel(direct_a ? a_block : ap, direct_a ? p.rs_a : 0, bp, mc, nc, kc, p.alpha, beta,
+                     p.C + ic * p.rs_c + jc * p.cs_c, p.rs_c, p.cs_c);
       }
     }
   }
@@ -521,7 +578,8 @@ struct Grid {
 template <class T>
 Grid choose_grid(const Problem<T>& p, int nt) {
   using P = Params<T>;
-  const double ca = pack_cost<T>(p.rs_a, p.cs_a, true), cb = pack_cost<T>(p.rs_b, p.cs_b, false);
+  const double ca = reads_a_directly(p) ? 0.0 : pack_cost<T>(p.rs_a, p.cs_a, true);
+  const double cb = pack_cost<T>(p.rs_b, p.cs_b, false);
   // One micro-tile k-step is kMR * kNV vector FMAs at two per cycle.
   constexpr double kTileStep = P::kMR * P::kNV / 2.0;
   Grid best{nt, 1};
@@ -568,6 +626,8 @@ void gemm_avx512(const Problem<T>& p, int threads) {
       sub.A = p.A + i0 * p.rs_a;
       sub.B = p.B + j0 * p.cs_b;
       sub.C = p.C + i0 * p.rs_c + j0 * p.cs_c;
+      // Rows of A are summed by the threads of the first column of the grid only, once each.
+      sub.a_row_sums = p.a_row_sums && j0 == 0 ? p.a_row_sums + i0 : nullptr;
       gemm_serial(sub, kc);
     }
   }

@@ -3,6 +3,8 @@
 
 #include <cstdint>
 
+#include "core/gemm.h"
+
 namespace wm::gemm::detail {
 
 // A normalized problem: M, N, K >= 1, alpha != 0, C does not alias A or B. The back ends compute
@@ -18,6 +20,10 @@ struct Problem {
   T beta;
   T* C;
   int64_t rs_c, cs_c;
+  // Optional fused work (row-major C only). a_row_sums points at the (sub-)problem's first row's sum, null
+  // for the threads of a split product that must not sum.
+  const GemmFusion<T>* fusion = nullptr;
+  T* a_row_sums = nullptr;
 };
 
 // GotoBLAS-style packed GEMM with AVX-512 micro-kernels, run on `threads` OpenMP threads (1 = on the

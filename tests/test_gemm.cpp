@@ -438,6 +438,68 @@ TEST(Batched, Deterministic) {
   EXPECT_EQ(std::memcmp(c1.data(), c2.data(), c1.size() * sizeof(float)), 0);
 }
 
+// ---------------------------------------------------------------------------------------------------------
+// Fused row sums (gemm_fused): the product's bits equal plain gemm's, and the row sums of A equal a plain
+// loop over k bit for bit, for every A layout, K split into several blocks, 1 and 2 threads.
+
+template <class T>
+void check_fused(int64_t M, int64_t N, int64_t K, Layout la, Layout lb, int threads, bool fresh, double beta) {
+  SCOPED_TRACE("M=" + std::to_string(M) + " N=" + std::to_string(N) + " K=" + std::to_string(K) + " A=" +
+               name(la) + " B=" + name(lb) + " threads=" + std::to_string(threads) +
+               (fresh ? " fresh" : " accumulate") + " beta=" + std::to_string(beta));
+  Mat<T> A(M, K, la), B(K, N, lb);
+  fill_random(A, 31);
+  fill_random(B, 32);
+  Mat<T> C0(M, N, Layout::kRowMajor);
+  fill_random(C0, 33);
+  Mat<T> plain = C0, fused = C0;
+  const int saved = omp_get_max_threads();
+  omp_set_num_threads(threads);
+  call_gemm(A, B, plain, T(1), T(beta));
+  std::vector<T> sums(static_cast<size_t>(M)), start(static_cast<size_t>(M));
+  for (int64_t i = 0; i < M; ++i) start[size_t(i)] = fresh ? T(0) : T(0.25) * T(i % 7) - T(0.5);
+  if (fresh) {
+    std::fill(sums.begin(), sums.end(), std::numeric_limits<T>::quiet_NaN());
+  } else {
+    sums = start;
+  }
+  wm::gemm::GemmFusion<T> fusion;
+  fusion.a_row_sums = sums.data();
+  fusion.a_row_sums_fresh = fresh;
+  wm::gemm::gemm_fused<T>(M, N, K, A.data(), A.rs, A.cs, B.data(), B.rs, B.cs, T(beta), fused.data(), fused.rs,
+                          fusion);
+  omp_set_num_threads(saved);
+  EXPECT_EQ(std::memcmp(plain.storage.data(), fused.storage.data(), plain.storage.size() * sizeof(T)), 0);
+  int64_t bad = 0;
+  for (int64_t i = 0; i < M; ++i) {
+    T s = start[size_t(i)];
+    for (int64_t k = 0; k < K; ++k) s += A(i, k);
+    if (sums[size_t(i)] != s && ++bad <= 5)
+      ADD_FAILURE() << "row sum " << i << " = " << sums[size_t(i)] << ", want " << s;
+  }
+  EXPECT_EQ(bad, 0);
+}
+
+TEST(GemmFused, RowSumsAndProductMatchPlainGemm) {
+  for (int threads : {1, 2}) {
+    for (Layout la : {Layout::kRowMajor, Layout::kColMajor, Layout::kStrided}) {
+      // 704 x 768 x 256 is a Transformer projection; K = 1100 spans three K blocks; N = 5000 two N blocks.
+      check_fused<float>(704, 768, 256, la, Layout::kColMajor, threads, true, 0.0);
+      check_fused<float>(45, 70, 1100, la, Layout::kRowMajor, threads, false, 1.0);
+      check_fused<float>(13, 5000, 20, la, Layout::kRowMajor, threads, true, 0.0);
+      check_fused<double>(100, 90, 700, la, Layout::kColMajor, threads, false, 0.5);
+    }
+  }
+}
+
+TEST(GemmFused, EmptyReductionAndEmptyOutput) {
+  // K == 0: C = beta·C, the row sums are the start values.
+  check_fused<float>(20, 30, 0, Layout::kRowMajor, Layout::kRowMajor, 2, false, 0.0);
+  check_fused<float>(20, 30, 0, Layout::kRowMajor, Layout::kRowMajor, 2, true, 1.0);
+  // N == 0: no C, but the row sums are computed.
+  check_fused<float>(20, 0, 40, Layout::kColMajor, Layout::kRowMajor, 2, true, 0.0);
+}
+
 TEST(Templates, DispatchOnPointerType) {
   float af[6] = {1, 2, 3, 4, 5, 6}, bf[6] = {1, 0, 0, 1, 1, 1}, cf[4];
   // (2,3)·(3,2) with alpha given as a double literal: T is deduced from the pointers.

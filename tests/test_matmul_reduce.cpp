@@ -66,6 +66,30 @@ TEST(Linear, MatchesMatmulPlusBias) {
   for (size_t i = 0; i < y.size(); ++i) EXPECT_NEAR(y[i], r[i], 1e-4);
 }
 
+// The bias gradient is summed while the weight-gradient GEMM packs gᵀ; at sizes that take the threaded path
+// (and with rows spanning several K blocks) it must equal the plain in-order column sums of g bit for bit,
+// both into a fresh gradient and accumulated onto an existing one.
+TEST(Linear, BiasGradientIsTheInOrderColumnSum) {
+  for (int64_t rows : {37, 1100}) {
+    Rng rng{static_cast<uint64_t>(rows)};
+    Tensor x = Tensor::randn({rows, 96}, rng).set_requires_grad(true);
+    Tensor w = Tensor::randn({80, 96}, rng).set_requires_grad(true);
+    Tensor b = Tensor::randn({80}, rng).set_requires_grad(true);
+    Tensor g = Tensor::randn({rows, 80}, rng);
+    std::vector<double> gv = g.to_vector();
+    for (int pass = 0; pass < 2; ++pass) {  // the second pass accumulates onto the first one's gradient
+      std::vector<double> before = pass == 0 ? std::vector<double>(80, 0.0) : b.grad().to_vector();
+      sum(mul(linear(x, w, b), g)).backward();
+      std::vector<double> db = b.grad().to_vector();
+      for (int64_t c = 0; c < 80; ++c) {
+        float acc = float(before[size_t(c)]);
+        for (int64_t i = 0; i < rows; ++i) acc += float(gv[size_t(i * 80 + c)]);
+        EXPECT_EQ(db[size_t(c)], double(acc)) << "rows " << rows << " pass " << pass << " column " << c;
+      }
+    }
+  }
+}
+
 TEST(Reduce, SumMeanMaxGradients) {
   Tensor x = leaf({2, 3, 4}, 21);
   EXPECT_TRUE(gradcheck([&] { return sum(x); }, {x}));

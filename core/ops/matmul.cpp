@@ -139,14 +139,24 @@ struct LinearNode : Node {
         gemm::gemm<T>(rows, in_f, out_f, T(1), gp, out_f, 1, w.data<T>(), w.strides()[0], w.strides()[1],
                       fresh ? T(0) : T(1), gx.data<T>(), in_f, 1);
       }
+      const bool bias_grad = bias.defined() && bias.requires_grad();
+      bool bias_done = false;
       if (w.requires_grad()) {
-        // dw (out,in) += gᵀ (out,rows) · x (rows,in); x was made row-contiguous in forward
+        // dw (out,in) += gᵀ (out,rows) · x (rows,in); x was made row-contiguous in forward. The bias gradient,
+        // the column sums of g, is the row sums of gᵀ: added up while the product packs gᵀ, in row order.
         bool fresh;
         Tensor gw = grad_target(w, fresh);
-        gemm::gemm<T>(out_f, in_f, rows, T(1), gp, 1, out_f, x.data<T>(), in_f, 1, fresh ? T(0) : T(1),
-                      gw.data<T>(), in_f, 1);
+        gemm::GemmFusion<T> fusion;
+        if (bias_grad) {
+          bool bias_fresh;
+          fusion.a_row_sums = grad_target(bias, bias_fresh).data<T>();
+          fusion.a_row_sums_fresh = bias_fresh;
+          bias_done = true;
+        }
+        gemm::gemm_fused<T>(out_f, in_f, rows, gp, 1, out_f, x.data<T>(), in_f, 1, fresh ? T(0) : T(1),
+                            gw.data<T>(), in_f, fusion);
       }
-      if (bias.defined() && bias.requires_grad()) {
+      if (bias_grad && !bias_done) {
         // db (out) += column sums of g; threads own disjoint column ranges, rows summed in order.
         bool fresh;
         T* db = grad_target(bias, fresh).data<T>();
