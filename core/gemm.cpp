@@ -187,12 +187,13 @@ void sgemm_batched(int64_t batch, int64_t M, int64_t N, int64_t K, float alpha, 
 }
 
 void sgemm_fused(int64_t M, int64_t N, int64_t K, const float* A, int64_t rs_a, int64_t cs_a, const float* B,
-                 int64_t rs_b, int64_t cs_b, float beta, float* C, int64_t rs_c, const GemmFusion<float>& fusion) {
+                 int64_t rs_b, int64_t cs_b, float beta, float* C, int64_t rs_c,
+                 const GemmFusion<float>& fusion) {
   gemm_fused_impl(M, N, K, A, rs_a, cs_a, B, rs_b, cs_b, beta, C, rs_c, fusion);
 }
 
-void dgemm_fused(int64_t M, int64_t N, int64_t K, const double* A, int64_t rs_a, int64_t cs_a, const double* B,
-                 int64_t rs_b, int64_t cs_b, double beta, double* C, int64_t rs_c,
+void dgemm_fused(int64_t M, int64_t N, int64_t K, const double* A, int64_t rs_a, int64_t cs_a,
+                 const double* B, int64_t rs_b, int64_t cs_b, double beta, double* C, int64_t rs_c,
                  const GemmFusion<double>& fusion) {
   gemm_fused_impl(M, N, K, A, rs_a, cs_a, B, rs_b, cs_b, beta, C, rs_c, fusion);
 }

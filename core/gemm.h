@@ -64,14 +64,16 @@ struct GemmFusion {
 // C (M,N) = A·B + beta * C with C row-major (cs_c == 1), plus the extras in `fusion`. Same determinism and
 // threading as gemm(); the product's bits equal gemm(..., alpha = 1, ...)'s.
 void sgemm_fused(int64_t M, int64_t N, int64_t K, const float* A, int64_t rs_a, int64_t cs_a, const float* B,
-                 int64_t rs_b, int64_t cs_b, float beta, float* C, int64_t rs_c, const GemmFusion<float>& fusion);
-void dgemm_fused(int64_t M, int64_t N, int64_t K, const double* A, int64_t rs_a, int64_t cs_a, const double* B,
-                 int64_t rs_b, int64_t cs_b, double beta, double* C, int64_t rs_c,
+                 int64_t rs_b, int64_t cs_b, float beta, float* C, int64_t rs_c,
+                 const GemmFusion<float>& fusion);
+void dgemm_fused(int64_t M, int64_t N, int64_t K, const double* A, int64_t rs_a, int64_t cs_a,
+                 const double* B, int64_t rs_b, int64_t cs_b, double beta, double* C, int64_t rs_c,
                  const GemmFusion<double>& fusion);
 
 template <class T>
-void gemm_fused(int64_t M, int64_t N, int64_t K, const T* A, int64_t rs_a, int64_t cs_a, const T* B, int64_t rs_b,
-                int64_t cs_b, std::type_identity_t<T> beta, T* C, int64_t rs_c, const GemmFusion<T>& fusion) {
+void gemm_fused(int64_t M, int64_t N, int64_t K, const T* A, int64_t rs_a, int64_t cs_a, const T* B,
+                int64_t rs_b, int64_t cs_b, std::type_identity_t<T> beta, T* C, int64_t rs_c,
+                const GemmFusion<T>& fusion) {
   static_assert(std::is_same_v<T, float> || std::is_same_v<T, double>, "gemm supports float and double");
   if constexpr (std::is_same_v<T, float>) {
     sgemm_fused(M, N, K, A, rs_a, cs_a, B, rs_b, cs_b, beta, C, rs_c, fusion);

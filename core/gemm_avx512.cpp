@@ -478,11 +478,11 @@ void macro_kernel(const T* ap, int64_t direct_rs_a, const T* bp, int64_t mc, int
       const int mr = int(std::min<int64_t>(P::kMR, mc - ir * P::kMR));
       T* tile = c + ir * P::kMR * rs_c + jr * P::kNR * cs_c;
       if (direct_rs_a > 0) {
-        kernel_table<T, true>[mr - 1][nv - 1](kc, ap + ir * P::kMR * direct_rs_a, direct_rs_a, b, alpha, beta, tile,
-                                              rs_c, cs_c, nr);
+        kernel_table<T, true>[mr - 1][nv - 1](kc, ap + ir * P::kMR * direct_rs_a, direct_rs_a, b, alpha, beta,
+                                              tile, rs_c, cs_c, nr);
       } else {
-        kernel_table<T, false>[mr - 1][nv - 1](kc, ap + ir * kc * P::kMRPack, 0, b, alpha, beta, tile, rs_c, cs_c,
-                                               nr);
+        kernel_table<T, false>[mr - 1][nv - 1](kc, ap + ir * kc * P::kMRPack, 0, b, alpha, beta, tile, rs_c,
+                                               cs_c, nr);
       }
     }
   }

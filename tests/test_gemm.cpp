@@ -443,9 +443,10 @@ TEST(Batched, Deterministic) {
 // loop over k bit for bit, for every A layout, K split into several blocks, 1 and 2 threads.
 
 template <class T>
-void check_fused(int64_t M, int64_t N, int64_t K, Layout la, Layout lb, int threads, bool fresh, double beta) {
-  SCOPED_TRACE("M=" + std::to_string(M) + " N=" + std::to_string(N) + " K=" + std::to_string(K) + " A=" +
-               name(la) + " B=" + name(lb) + " threads=" + std::to_string(threads) +
+void check_fused(int64_t M, int64_t N, int64_t K, Layout la, Layout lb, int threads, bool fresh,
+                 double beta) {
+  SCOPED_TRACE("M=" + std::to_string(M) + " N=" + std::to_string(N) + " K=" + std::to_string(K) +
+               " A=" + name(la) + " B=" + name(lb) + " threads=" + std::to_string(threads) +
                (fresh ? " fresh" : " accumulate") + " beta=" + std::to_string(beta));
   Mat<T> A(M, K, la), B(K, N, lb);
   fill_random(A, 31);
@@ -466,8 +467,8 @@ void check_fused(int64_t M, int64_t N, int64_t K, Layout la, Layout lb, int thre
   wm::gemm::GemmFusion<T> fusion;
   fusion.a_row_sums = sums.data();
   fusion.a_row_sums_fresh = fresh;
-  wm::gemm::gemm_fused<T>(M, N, K, A.data(), A.rs, A.cs, B.data(), B.rs, B.cs, T(beta), fused.data(), fused.rs,
-                          fusion);
+  wm::gemm::gemm_fused<T>(M, N, K, A.data(), A.rs, A.cs, B.data(), B.rs, B.cs, T(beta), fused.data(),
+                          fused.rs, fusion);
   omp_set_num_threads(saved);
   EXPECT_EQ(std::memcmp(plain.storage.data(), fused.storage.data(), plain.storage.size() * sizeof(T)), 0);
   int64_t bad = 0;

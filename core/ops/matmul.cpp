@@ -142,8 +142,9 @@ struct LinearNode : Node {
       const bool bias_grad = bias.defined() && bias.requires_grad();
       bool bias_done = false;
       if (w.requires_grad()) {
-        // dw (out,in) += gᵀ (out,rows) · x (rows,in); x was made row-contiguous in forward. The bias gradient,
-        // the column sums of g, is the row sums of gᵀ: added up while the product packs gᵀ, in row order.
+        // dw (out,in) += gᵀ (out,rows) · x (rows,in); x was made row-contiguous in forward. The bias
+        // gradient, the column sums of g, is the row sums of gᵀ: added up while the product packs gᵀ, in row
+        // order.
         bool fresh;
         Tensor gw = grad_target(w, fresh);
         gemm::GemmFusion<T> fusion;
