@@ -79,14 +79,13 @@ void gemm_portable(const Problem<T>& p, int threads) {
 }
 #endif
 
-// The fused row sums done outside the back end's loop nest, on one thread: the K == 0 and N == 0 cases,
+// The fused row sums outside the back end's loop nest, on the calling thread: the K == 0 and N == 0 cases,
 // and every product of the portable back end.
 template <class T>
-void fusion_after(const Problem<T>& p) {
-  if (p.fusion == nullptr) return;
+void row_sums_on_one_thread(const Problem<T>& p) {
   if (T* sums = p.a_row_sums) {
     for (int64_t i = 0; i < p.M; ++i) {
-      T s = p.fusion->a_row_sums_fresh ? T(0) : sums[i];
+      T s = p.a_row_sums_fresh ? T(0) : sums[i];
       for (int64_t k = 0; k < p.K; ++k) s += p.A[i * p.rs_a + k * p.cs_a];
       sums[i] = s;
     }
@@ -99,7 +98,7 @@ void gemm_one(Problem<T> p, int max_threads) {
   if (p.M <= 0 || p.N <= 0) return;
   if (p.K <= 0 || p.alpha == T(0)) {
     scale_c(p.M, p.N, p.beta, p.C, p.rs_c, p.cs_c);
-    if (p.K <= 0) fusion_after(p);  // alpha == 0 never comes with a fusion (gemm_fused has alpha 1)
+    if (p.K <= 0) row_sums_on_one_thread(p);  // gemm_fused has alpha 1, so alpha == 0 never sums rows
     return;
   }
   // Strides of a dimension of extent 1 are never used; make them unit so the fast packing paths apply.
@@ -120,7 +119,7 @@ void gemm_one(Problem<T> p, int max_threads) {
   detail::gemm_avx512(p, threads);
 #else
   gemm_portable(p, threads);
-  fusion_after(p);
+  row_sums_on_one_thread(p);
 #endif
 }
 
@@ -128,11 +127,11 @@ template <class T>
 void gemm_fused_impl(int64_t M, int64_t N, int64_t K, const T* A, int64_t rs_a, int64_t cs_a, const T* B,
                      int64_t rs_b, int64_t cs_b, T beta, T* C, int64_t rs_c, const GemmFusion<T>& fusion) {
   Problem<T> p{M, N, K, T(1), A, rs_a, cs_a, B, rs_b, cs_b, beta, C, rs_c, 1};
-  p.fusion = &fusion;
   p.a_row_sums = fusion.a_row_sums;
+  p.a_row_sums_fresh = fusion.a_row_sums_fresh;
   if (M <= 0) return;
   if (N <= 0) {  // no C, but the row sums are still asked for
-    fusion_after(p);
+    row_sums_on_one_thread(p);
     return;
   }
   gemm_one(p, available_threads());

@@ -491,12 +491,12 @@ void macro_kernel(const T* ap, int64_t direct_rs_a, const T* bp, int64_t mc, int
 // Row-major fp32 A is read in place (see micro_kernel) instead of packed: 3-8 % faster on the Transformer's
 // products, 20-30 % on attention's small batched ones. Not when the row stride is a multiple of 4 KB: the 14
 // rows' lines then fall into one L1 set (64 sets of 64 B) and evict each other (1024³ ran 40 % slower).
-// Row sums, when asked for, are taken while packing, so such products pack as before.
+// Row sums, when asked for, are taken while packing, so the threads that sum pack as before (either way the
+// product's bits are the same).
 template <class T>
 bool reads_a_directly(const Problem<T>& p) {
-  const bool sums_rows = p.fusion != nullptr && p.fusion->a_row_sums != nullptr;
   const bool aliasing_rows = (p.rs_a * int64_t(sizeof(T))) % 4096 == 0;
-  return std::is_same_v<T, float> && p.cs_a == 1 && p.rs_a > 0 && !aliasing_rows && !sums_rows;
+  return std::is_same_v<T, float> && p.cs_a == 1 && p.rs_a > 0 && !aliasing_rows && p.a_row_sums == nullptr;
 }
 
 // ---------------------------------------------------------------------------------------------------------
@@ -513,7 +513,7 @@ void gemm_serial(const Problem<T>& p, int64_t kc_block) {
   const int64_t a_elems = round_up(kc_block * ceil_div(bl.mc, P::kMR) * P::kMRPack, 64);
   T* bp = static_cast<T*>(tls_workspace.get(sizeof(T) * size_t(b_elems + a_elems)));
   T* ap = bp + b_elems;
-  if (p.a_row_sums && p.fusion->a_row_sums_fresh) std::fill(p.a_row_sums, p.a_row_sums + p.M, T(0));
+  if (p.a_row_sums && p.a_row_sums_fresh) std::fill(p.a_row_sums, p.a_row_sums + p.M, T(0));
   const bool direct_a = reads_a_directly(p);
 
   for (int64_t jc = 0; jc < p.N; jc += bl.nc) {

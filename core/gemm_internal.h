@@ -3,8 +3,6 @@
 
 #include <cstdint>
 
-#include "core/gemm.h"
-
 namespace wm::gemm::detail {
 
 // A normalized problem: M, N, K >= 1, alpha != 0, C does not alias A or B. The back ends compute
@@ -20,10 +18,11 @@ struct Problem {
   T beta;
   T* C;
   int64_t rs_c, cs_c;
-  // Optional fused work (row-major C only). a_row_sums points at the (sub-)problem's first row's sum, null
-  // for the threads of a split product that must not sum.
-  const GemmFusion<T>* fusion = nullptr;
+  // Optional fused row sums (gemm_fused, row-major C only): a_row_sums[i] += sum over k of A(i,k), starting
+  // from zero when a_row_sums_fresh. In a thread's sub-problem it points at that sub-problem's first row, or
+  // is null for the threads of a split product that must not sum.
   T* a_row_sums = nullptr;
+  bool a_row_sums_fresh = false;
 };
 
 // GotoBLAS-style packed GEMM with AVX-512 micro-kernels, run on `threads` OpenMP threads (1 = on the
