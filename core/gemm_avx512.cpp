@@ -7,7 +7,7 @@
 //       pack B[pc:pc+KC, jc:jc+NC] -> Bp     NR-wide micro-panels, k-major
 //       for ic in M step MC                  A block (MC,KC) lives in L2
 //         pack A[ic:ic+MC, pc:pc+KC] -> Ap   MR-tall micro-panels, k-major (row-major fp32 A is read in
-//                                            place instead, see reads_a_directly)
+//                                            place instead, see a_mode_of)
 //         for jr in NC step NR               B micro-panel (KC,NR) stays in L1/L2 across the ir loop
 //           for ir in MC step MR             A micro-panel streams from L2
 //             micro_kernel: C[ir:ir+MR, jr:jr+NR] (+)= Ap_ir · Bp_jr   (MR x NR tile held in registers)
@@ -353,10 +353,13 @@ void pack_B_block(T* bp, const T* b, int64_t kc, int64_t nc, int64_t rs_b, int64
 // MR < kMR and NV < kNV are the edge variants; each C element is accumulated in the same order (k
 // ascending, one FMA per k) in every variant, so edge tiles round exactly like interior ones.
 
-// kDirectA: A is read in place instead of from a packed panel, A(i,k) = a[i*rs_a + k] (row-major A, whose
-// transposing pack would cost more than the broadcasts from 14 row streams do).
-template <class T, int MR, int NV, bool kDirectA>
-void micro_kernel(int64_t kc, const T* __restrict a, int64_t rs_a, const T* __restrict b, T alpha, T beta,
+// How the micro-kernel reads A. Packed: from a packed micro-panel. Row-major: in place, A(i,k) = a[i*sa + k]
+// (its transposing pack would cost more than the broadcasts from 14 row streams do). Column-major: in place,
+// A(i,k) = a[i + k*sa] (the 14 values of one k are adjacent, so this reads less than the pack would write).
+enum AMode : int { kPackedA = 0, kRowMajorA = 1, kColMajorA = 2 };
+
+template <class T, int MR, int NV, int kA>
+void micro_kernel(int64_t kc, const T* __restrict a, int64_t sa, const T* __restrict b, T alpha, T beta,
                   T* __restrict c, int64_t rs_c, int64_t cs_c, int nr) {
   using S = Simd<T>;
   using P = Params<T>;
@@ -385,11 +388,11 @@ void micro_kernel(int64_t kc, const T* __restrict a, int64_t rs_a, const T* __re
     for (int v = 0; v < NV; ++v) bv[v] = S::load(b + v * L);
 #pragma GCC unroll 16
     for (int i = 0; i < MR; ++i) {
-      Reg ai = S::set1(kDirectA ? a[i * rs_a] : a[i]);
+      Reg ai = S::set1(kA == kRowMajorA ? a[i * sa] : a[i]);
 #pragma GCC unroll 4
       for (int v = 0; v < NV; ++v) acc[i][v] = S::fmadd(ai, bv[v], acc[i][v]);
     }
-    a += kDirectA ? 1 : P::kMRPack;
+    a += kA == kPackedA ? P::kMRPack : kA == kRowMajorA ? 1 : sa;
     b += P::kNR;
   }
 
@@ -448,15 +451,15 @@ void micro_kernel(int64_t kc, const T* __restrict a, int64_t rs_a, const T* __re
 template <class T>
 using KernelFn = void (*)(int64_t, const T*, int64_t, const T*, T, T, T*, int64_t, int64_t, int);
 
-// kernel_table<T, D>[mr - 1][nv - 1] computes an (mr, <= nv * kLanes) tile.
-template <class T, bool D, size_t... I>
+// kernel_table<T, A>[mr - 1][nv - 1] computes an (mr, <= nv * kLanes) tile reading A in mode A.
+template <class T, int A, size_t... I>
 constexpr std::array<std::array<KernelFn<T>, 2>, sizeof...(I)> make_kernel_table(std::index_sequence<I...>) {
   static_assert(Params<T>::kNV == 2);
-  return {{{&micro_kernel<T, int(I) + 1, 1, D>, &micro_kernel<T, int(I) + 1, 2, D>}...}};
+  return {{{&micro_kernel<T, int(I) + 1, 1, A>, &micro_kernel<T, int(I) + 1, 2, A>}...}};
 }
 
-template <class T, bool D>
-constexpr auto kernel_table = make_kernel_table<T, D>(std::make_index_sequence<Params<T>::kMR>{});
+template <class T, int A>
+constexpr auto kernel_table = make_kernel_table<T, A>(std::make_index_sequence<Params<T>::kMR>{});
 
 // ---------------------------------------------------------------------------------------------------------
 // Macro-kernel: C block (mc, nc) (+)= alpha * Ap·Bp over the packed blocks.
@@ -464,10 +467,11 @@ constexpr auto kernel_table = make_kernel_table<T, D>(std::make_index_sequence<P
 //   Bp: packed B block, ceil(nc/kNR) micro-panels of (kc, kNR).
 // jr outside ir: one B micro-panel stays in L1 while all A micro-panels of the block stream past it.
 
-// direct_rs_a > 0: ap is A itself (row-major, that row stride), not a packed block.
+// a_mode kPackedA: ap is the packed A block. Otherwise ap is A itself at the block's first element, with
+// stride sa as micro_kernel reads it.
 template <class T>
-void macro_kernel(const T* ap, int64_t direct_rs_a, const T* bp, int64_t mc, int64_t nc, int64_t kc, T alpha,
-                  T beta, T* c, int64_t rs_c, int64_t cs_c) {
+void macro_kernel(const T* ap, AMode a_mode, int64_t sa, const T* bp, int64_t mc, int64_t nc, int64_t kc,
+                  T alpha, T beta, T* c, int64_t rs_c, int64_t cs_c) {
   using P = Params<T>;
   constexpr int L = Simd<T>::kLanes;
   for (int64_t jr = 0; jr * P::kNR < nc; ++jr) {
@@ -477,26 +481,48 @@ void macro_kernel(const T* ap, int64_t direct_rs_a, const T* bp, int64_t mc, int
     for (int64_t ir = 0; ir * P::kMR < mc; ++ir) {
       const int mr = int(std::min<int64_t>(P::kMR, mc - ir * P::kMR));
       T* tile = c + ir * P::kMR * rs_c + jr * P::kNR * cs_c;
-      if (direct_rs_a > 0) {
-        kernel_table<T, true>[mr - 1][nv - 1](kc, ap + ir * P::kMR * direct_rs_a, direct_rs_a, b, alpha, beta,
-                                              tile, rs_c, cs_c, nr);
+      if (a_mode == kRowMajorA) {
+        kernel_table<T, kRowMajorA>[mr - 1][nv - 1](kc, ap + ir * P::kMR * sa, sa, b, alpha, beta, tile, rs_c,
+                                                    cs_c, nr);
+      } else if (a_mode == kColMajorA) {
+        kernel_table<T, kColMajorA>[mr - 1][nv - 1](kc, ap + ir * P::kMR, sa, b, alpha, beta, tile, rs_c,
+                                                    cs_c, nr);
       } else {
-        kernel_table<T, false>[mr - 1][nv - 1](kc, ap + ir * kc * P::kMRPack, 0, b, alpha, beta, tile, rs_c,
-                                               cs_c, nr);
+        kernel_table<T, kPackedA>[mr - 1][nv - 1](kc, ap + ir * kc * P::kMRPack, 0, b, alpha, beta, tile,
+                                                  rs_c, cs_c, nr);
       }
     }
   }
 }
 
 // Row-major fp32 A is read in place (see micro_kernel) instead of packed: 3-8 % faster on the Transformer's
-// products, 20-30 % on attention's small batched ones. Not when the row stride is a multiple of 4 KB: the 14
-// rows' lines then fall into one L1 set (64 sets of 64 B) and evict each other (1024³ ran 40 % slower).
-// Row sums, when asked for, are taken while packing, so the threads that sum pack as before (either way the
+// products, 20-30 % on attention's small batched ones; so is column-major fp32 A (the weight-gradient
+// products gᵀ·x, whose A the pack would only copy). Not when the stride between the 14 rows (row-major) or
+// the kc columns (column-major) is a multiple of 4 KB: their lines then fall into one L1 set (64 sets of 64
+// B) and evict each other (1024³ ran 40 % slower). Row sums of a row-major A are taken while packing, so the
+// threads that sum pack as before; those of a column-major A are vector sums over k (either way the
 // product's bits are the same).
 template <class T>
-bool reads_a_directly(const Problem<T>& p) {
-  const bool aliasing_rows = (p.rs_a * int64_t(sizeof(T))) % 4096 == 0;
-  return std::is_same_v<T, float> && p.cs_a == 1 && p.rs_a > 0 && !aliasing_rows && p.a_row_sums == nullptr;
+AMode a_mode_of(const Problem<T>& p) {
+  if (!std::is_same_v<T, float>) return kPackedA;
+  auto aliasing = [](int64_t stride) { return (stride * int64_t(sizeof(T))) % 4096 == 0; };
+  if (p.cs_a == 1 && p.rs_a > 0 && !aliasing(p.rs_a) && p.a_row_sums == nullptr) return kRowMajorA;
+  if (p.rs_a == 1 && p.cs_a > 1 && !aliasing(p.cs_a)) return kColMajorA;
+  return kPackedA;
+}
+
+// sums[i] += A(i,k) for k in [0, kc) in k order, i < mc, for a column-major A block read in place (a(i,k) at
+// a[i + k*cs]): the same additions in the same order as add_packed_row_sums.
+template <class T>
+void add_col_major_row_sums(const T* a, int64_t cs, int64_t mc, int64_t kc, T* sums) {
+  using S = Simd<T>;
+  constexpr int L = S::kLanes;
+  for (int64_t i0 = 0; i0 < mc; i0 += L) {
+    const typename S::Mask m = first_lanes<T>(int(std::min<int64_t>(L, mc - i0)));
+    typename S::Reg acc = S::maskz_loadu(m, sums + i0);
+    for (int64_t k = 0; k < kc; ++k) acc = S::add(acc, S::maskz_loadu(m, a + k * cs + i0));
+    S::mask_storeu(sums + i0, m, acc);
+  }
 }
 
 // ---------------------------------------------------------------------------------------------------------
@@ -514,7 +540,7 @@ void gemm_serial(const Problem<T>& p, int64_t kc_block) {
   T* bp = static_cast<T*>(tls_workspace.get(sizeof(T) * size_t(b_elems + a_elems)));
   T* ap = bp + b_elems;
   if (p.a_row_sums && p.a_row_sums_fresh) std::fill(p.a_row_sums, p.a_row_sums + p.M, T(0));
-  const bool direct_a = reads_a_directly(p);
+  const AMode a_mode = a_mode_of(p);
 
   for (int64_t jc = 0; jc < p.N; jc += bl.nc) {
     const int64_t nc = std::min(bl.nc, p.N - jc);
@@ -526,13 +552,15 @@ void gemm_serial(const Problem<T>& p, int64_t kc_block) {
       for (int64_t ic = 0; ic < p.M; ic += bl.mc) {
         const int64_t mc = std::min(bl.mc, p.M - ic);
         const T* a_block = p.A + ic * p.rs_a + pc * p.cs_a;
-        if (!direct_a) {
+        // A's rows are summed in the first jc block only (a packed A is packed again for every one).
+        if (a_mode == kPackedA) {
           pack_A_block(ap, a_block, mc, kc, p.rs_a, p.cs_a);
-          // A is packed again for every jc block; its rows are summed on the first only.
           if (p.a_row_sums && jc == 0) add_packed_row_sums(ap, mc, kc, p.a_row_sums + ic);
+        } else if (a_mode == kColMajorA && p.a_row_sums && jc == 0) {
+          add_col_major_row_sums(a_block, p.cs_a, mc, kc, p.a_row_sums + ic);
         }
-        macro_kernel(direct_a ? a_block : ap, direct_a ? p.rs_a : 0, bp, mc, nc, kc, p.alpha, beta,
-                     p.C + ic * p.rs_c + jc * p.cs_c, p.rs_c, p.cs_c);
+        macro_kernel(a_mode == kPackedA ? ap : a_block, a_mode, a_mode == kRowMajorA ? p.rs_a : p.cs_a, bp,
+                     mc, nc, kc, p.alpha, beta, p.C + ic * p.rs_c + jc * p.cs_c, p.rs_c, p.cs_c);
       }
     }
   }
@@ -578,7 +606,7 @@ struct Grid {
 template <class T>
 Grid choose_grid(const Problem<T>& p, int nt) {
   using P = Params<T>;
-  const double ca = reads_a_directly(p) ? 0.0 : pack_cost<T>(p.rs_a, p.cs_a, true);
+  const double ca = a_mode_of(p) != kPackedA ? 0.0 : pack_cost<T>(p.rs_a, p.cs_a, true);
   const double cb = pack_cost<T>(p.rs_b, p.cs_b, false);
   // One micro-tile k-step is kMR * kNV vector FMAs at two per cycle.
   constexpr double kTileStep = P::kMR * P::kNV / 2.0;

@@ -1,4 +1,5 @@
 #include <gtest/gtest.h>
+#include <cstring>
 
 #include "core/autograd.h"
 #include "core/ops/elementwise.h"
@@ -116,6 +117,47 @@ TEST(Memory, PoolReusesFreedBlocks) {
   EXPECT_EQ(CachingAllocator::size_class(1000), 1024u);
   EXPECT_GE(CachingAllocator::size_class(5000), 5000u);
   EXPECT_LE(CachingAllocator::size_class(1 << 20 | 1), (1u << 20) * 9 / 8);
+}
+
+TEST(Memory, LargeBlocksAreDisjointAlignedAndGoBackWhenIdle) {
+  auto& pool = CachingAllocator::instance();
+  pool.empty_cache();
+  const size_t carved_before = pool.stats().bytes_carved;
+  // Sizes around the 64 KB threshold and one larger than a whole chunk.
+  const std::vector<size_t> sizes = {(64 << 10) - 4, 64 << 10, 300 << 10, 3 << 20, 300 << 20};
+  {
+    std::vector<std::unique_ptr<Storage>> blocks;
+    for (size_t bytes : sizes) blocks.push_back(std::make_unique<Storage>(bytes));
+    for (size_t b = 0; b < blocks.size(); ++b) {
+      EXPECT_EQ(reinterpret_cast<uintptr_t>(blocks[b]->data()) % 64, 0u) << sizes[b];
+      std::memset(blocks[b]->data(), int(b + 1), sizes[b]);
+    }
+    // Every block still holds its own pattern: none overlaps another.
+    for (size_t b = 0; b < blocks.size(); ++b) {
+      const auto* d = static_cast<const unsigned char*>(blocks[b]->data());
+      EXPECT_EQ(d[0], b + 1);
+      EXPECT_EQ(d[sizes[b] - 1], b + 1);
+    }
+    if (CachingAllocator::carves(sizes.back())) {
+      EXPECT_GT(pool.stats().bytes_carved, carved_before + (300u << 20));
+    }
+    // A cached block is handed out again, and empty_cache keeps a chunk whose block is in use.
+    const void* first = blocks[2]->data();
+    blocks[2].reset();
+    Storage again(300 << 10);
+    EXPECT_EQ(again.data(), first);
+    pool.empty_cache();
+    std::memset(again.data(), 7, 300 << 10);
+  }
+  // Nothing of this test is in use any more: its chunks go back to the system.
+  pool.empty_cache();
+  const size_t carved_after = pool.stats().bytes_carved;
+  if (carved_before == 0) {
+    EXPECT_EQ(carved_after, 0u);
+  } else {  // blocks of earlier tests keep the chunk they share with this test's small blocks
+    EXPECT_LT(carved_after, carved_before + (300u << 20));
+  }
+  EXPECT_FALSE(CachingAllocator::carves(4096));
 }
 
 TEST(Autograd, AccumulatesAcrossBackwardCallsAndFreesGraph) {

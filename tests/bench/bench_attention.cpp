@@ -114,5 +114,19 @@ int main(int argc, char** argv) {
       scaled_dot_product_attention(q, k, v).backward(g);
     });
   }
+  // What the Transformer layers run: causal self-attention straight from the fused projection (B,T,3·D).
+  {
+    Tensor qkv = Tensor::randn({B, T, 3 * H * Dh}, rng);
+    Tensor g = Tensor::randn({B, T, H * Dh}, rng);
+    qkv.set_requires_grad();
+    row("self_attention_qkv fwd (no grad), causal", "(64,11,768)", [&] {
+      NoGradGuard ng;
+      self_attention_qkv(qkv, int(H), true);
+    });
+    row("self_attention_qkv fwd+bwd, causal", "(64,11,768)", [&] {
+      qkv.clear_grad();
+      self_attention_qkv(qkv, int(H), true).backward(g);
+    });
+  }
   return 0;
 }
