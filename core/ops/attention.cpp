@@ -139,6 +139,36 @@ std::array<Rows<T>, 3> pair_rows(const Dims& dm, const Operand<T>& oq, const Ope
           rows_of(ov, b, h, dm.Tk, dm.Dv, scratch + sl.v)};
 }
 
+// Pairs ahead of the one being computed whose rows are asked for (see prefetch_rows).
+constexpr int64_t kPrefetchPairs = 2;
+
+// Asks for the cache lines of n rows of D values, row i at p + i·rs (for writing when `write`). A pair's rows
+// are scattered — one token's slice every 3 KB in the fused projection — which the hardware prefetchers do
+// not follow; inside a training step they come from L3 or DRAM, and the attention of the encoder step took
+// twice its time on cache-resident operands.
+template <class T>
+inline void prefetch_rows(const T* p, int64_t n, int64_t rs, int64_t D, bool write = false) {
+  constexpr int64_t kLine = 64 / int64_t(sizeof(T));
+  for (int64_t i = 0; i < n; ++i)
+    for (int64_t d = 0; d < D; d += kLine) {
+      if (write)
+        __builtin_prefetch(p + i * rs + d, 1, 3);
+      else
+        __builtin_prefetch(p + i * rs + d, 0, 3);
+    }
+}
+
+// The q, k and v rows of pair `pair` of operands read in place (others are gathered, and their gather
+// reads them anyway).
+template <class T>
+inline void prefetch_pair_rows(const Dims& dm, const Operand<T>& oq, const Operand<T>& ok,
+                               const Operand<T>& ov, int64_t pair) {
+  const int64_t b = pair / dm.H, h = pair % dm.H;
+  if (oq.sd == 1) prefetch_rows(oq.p + b * oq.sb + h * oq.sh, dm.Tq, oq.st, dm.Dh);
+  if (ok.sd == 1) prefetch_rows(ok.p + b * ok.sb + h * ok.sh, dm.Tk, ok.st, dm.Dh);
+  if (ov.sd == 1) prefetch_rows(ov.p + b * ov.sb + h * ov.sh, dm.Tk, ov.st, dm.Dv);
+}
+
 #ifdef __AVX512F__
 // 16 rows of 16 floats (row j at src[j], rows j >= n read as zeros) -> dst + k·ld, k = 0..15, the
 // transposed rows: the classic four-stage in-register shuffle network.
@@ -461,6 +491,7 @@ struct AttentionNode : Node {
         constexpr int kD = decltype(kd)::value;
         for_pairs<T>(dm, sl.total, work, [&](int64_t pair, T* scratch) {
           const int64_t b = pair / dm.H, h = pair % dm.H;
+          if (pair + kPrefetchPairs < dm.pairs()) prefetch_pair_rows(dm, oq, ok, ov, pair + kPrefetchPairs);
           const auto [qr, kr, vr] = pair_rows(dm, oq, ok, ov, b, h, scratch, sl);
           T* dq = dqp ? dqp + pair * dm.Tq * dm.Dh : nullptr;
           T* dk = dkp ? dkp + pair * dm.Tk * dm.Dh : nullptr;
@@ -498,6 +529,7 @@ Tensor attention_forward(const Tensor& q, const Tensor& k, const Tensor& v, cons
       constexpr int kD = decltype(kd)::value;
       for_pairs<T>(dm, sl.total, work, [&](int64_t pair, T* scratch) {
         const int64_t b = pair / dm.H, h = pair % dm.H;
+        if (pair + kPrefetchPairs < dm.pairs()) prefetch_pair_rows(dm, oq, ok, ov, pair + kPrefetchPairs);
         const auto [qr, kr, vr] = pair_rows(dm, oq, ok, ov, b, h, scratch, sl);
         T* prob = pp ? pp + pair * dm.Tq * dm.Tkp() : scratch + sl.p;
         forward_pair<T, kD>(dm, qr, kr, vr, fp ? fp + b * dm.Tk : nullptr, prob,
@@ -576,6 +608,13 @@ struct SelfAttentionQKVNode : Node {
         constexpr int kD = decltype(kd)::value;
         for_pairs<T>(dm, sl.total, work, [&](int64_t pair, T* scratch) {
           const int64_t b = pair / dm.H, h = pair % dm.H;
+          if (const int64_t ahead = pair + kPrefetchPairs; ahead < dm.pairs()) {
+            const int64_t ab = ahead / dm.H, ah = ahead % dm.H;
+            prefetch_pair_rows(dm, oq, ok, ov, ahead);
+            prefetch_rows(gp + ab * dm.Tq * D + ah * dm.Dh, dm.Tq, D, dm.Dh);
+            for (int s = 0; s < 3; ++s)
+              prefetch_rows(dp + ab * dm.Tq * row + s * D + ah * dm.Dh, dm.Tq, row, dm.Dh, true);
+          }
           const auto [qr, kr, vr] = pair_rows(dm, oq, ok, ov, b, h, scratch, sl);
           T* dq = dp + b * dm.Tq * row + h * dm.Dh;
           if (fresh)  // this pair's slices of a new buffer; pairs cover it exactly once
