@@ -387,18 +387,41 @@ void adam_chunk_f32(float* __restrict p, const float* __restrict g, float* __res
 }
 #endif
 
-// p, g, m, v (n,) — one parameter's flat data and moments.
-template <class T, bool kL2, bool kDecoupled>
-void adam_update(T* p, const T* g, T* m, T* v, int64_t n, const AdamCoeffs& c) {
-  const AdamConsts<T> k(c);
-  parallel_for(n, n * 12, [&](int64_t b, int64_t e) {
+// One parameter's flat data, gradient and moments, and its coefficients for this step.
+struct AdamItem {
+  DType dtype;
+  void* p;
+  const void* g;
+  void *m, *v;
+  int64_t n;
+  AdamCoeffs c;
+};
+
+// Every parameter in one parallel region: the elements of all of them, end to end, are split once over the
+// threads (one fork/join per step instead of one per tensor, and no barrier where a small tensor leaves a
+// thread idle). Each element gets the same operations whichever thread takes it.
+template <bool kL2, bool kDecoupled>
+void adam_update_all(const std::vector<AdamItem>& items, int64_t total) {
+  parallel_for(total, total * 12, [&](int64_t b, int64_t e) {
+    int64_t base = 0;
+    for (const AdamItem& it : items) {
+      const int64_t lo = std::max(b, base) - base, hi = std::min(e, base + it.n) - base;
+      base += it.n;
+      if (lo >= hi) continue;
+      WM_DISPATCH(it.dtype, T, {
+        const AdamConsts<T> k(it.c);
+        T* p = static_cast<T*>(it.p);
+        const T* g = static_cast<const T*>(it.g);
+        T *m = static_cast<T*>(it.m), *v = static_cast<T*>(it.v);
 #if defined(__AVX512F__)
-    if constexpr (std::is_same_v<T, float>) {
-      adam_chunk_f32<kL2, kDecoupled>(p, g, m, v, b, e, k);
-      return;
-    }
+        if constexpr (std::is_same_v<T, float>)
+          adam_chunk_f32<kL2, kDecoupled>(p, g, m, v, lo, hi, k);
+        else
 #endif
-    adam_chunk<T, kL2, kDecoupled>(p, g, m, v, b, e, k);
+          adam_chunk<T, kL2, kDecoupled>(p, g, m, v, lo, hi, k);
+      });
+      if (base >= e) break;
+    }
   });
 }
 
@@ -407,6 +430,9 @@ void adam_update(T* p, const T* g, T* m, T* v, int64_t n, const AdamCoeffs& c) {
 namespace detail {
 
 void AdamBase::step() {
+  thread_local std::vector<AdamItem> items;  // reused: no allocation per step once warm
+  items.clear();
+  int64_t total = 0;
   for (size_t i = 0; i < params_.size(); ++i) {
     Tensor g = grad_of(i);
     if (!g.defined()) continue;
@@ -419,18 +445,14 @@ void AdamBase::step() {
     c.step_size = lr_ / (1.0 - std::pow(opt_.beta1, double(t)));
     c.bc2_sqrt = std::sqrt(1.0 - std::pow(opt_.beta2, double(t)));
     const Tensor& p = params_[i].param;
-    WM_DISPATCH(p.dtype(), T, {
-      T* pd = p.data<T>();
-      const T* gd = g.data<T>();
-      T* md = s.buffers[0].data<T>();
-      T* vd = s.buffers[1].data<T>();
-      with_flag(c.wd != 0, [&](auto l2) {
-        with_flag(decoupled_ && opt_.weight_decay != 0, [&](auto dec) {
-          adam_update<T, decltype(l2)::value, decltype(dec)::value>(pd, gd, md, vd, p.numel(), c);
-        });
-      });
-    });
+    items.push_back({p.dtype(), p.raw_data(), g.raw_data(), s.buffers[0].raw_data(), s.buffers[1].raw_data(),
+                     p.numel(), c});
+    total += p.numel();
   }
+  with_flag(!decoupled_ && opt_.weight_decay != 0, [&](auto l2) {
+    with_flag(decoupled_ && opt_.weight_decay != 0,
+              [&](auto dec) { adam_update_all<decltype(l2)::value, decltype(dec)::value>(items, total); });
+  });
   ++step_count_;
 }
 

@@ -10,6 +10,7 @@
 #include <numbers>
 
 #include "core/lr_schedule.h"
+#include "core/ops/elementwise.h"
 #include "core/optim.h"
 #include "core/safetensors.h"
 
@@ -438,4 +439,46 @@ TEST(Adam, Float32MatchesFloat64AndIgnoresThreadCount) {
   double worst = 0;
   for (int64_t i = 0; i < n; ++i) worst = std::max(worst, std::abs(a[i] - r[i]));
   EXPECT_LT(worst, 1e-5);
+}
+
+TEST(AdamW, ManyParametersInOneStepEqualEachOnItsOwn) {
+  // The step splits the elements of all parameters, end to end, over the threads: chunks start and end
+  // inside tensors, and a tensor may be shared by both threads. Every parameter must come out exactly as if
+  // it were the only one, in float32 and float64 alike, with the skipped (gradient-less) one untouched.
+  const std::vector<int64_t> sizes = {5, 40000, 3, 70001, 17, 1};
+  Rng rng(21);
+  std::vector<Tensor> init, grads;
+  for (size_t i = 0; i < sizes.size(); ++i) {
+    const DType dt = i % 3 == 1 ? DType::F64 : DType::F32;
+    init.push_back(Tensor::randn({sizes[i]}, rng, dt));
+    grads.push_back(Tensor::randn({sizes[i]}, rng, dt));
+  }
+  const AdamWOptions o{.lr = 1e-2, .weight_decay = 0.1};
+  const int saved = omp_get_max_threads();
+  omp_set_num_threads(2);
+  std::vector<Tensor> together;
+  std::vector<ParamRef> refs;
+  for (size_t i = 0; i < sizes.size(); ++i) {
+    together.push_back(init[i].clone().set_requires_grad());
+    std::string name = "p";  // (not "p" + to_string: GCC 12 warns falsely on that)
+    name += std::to_string(i);
+    refs.push_back({name, together.back()});
+  }
+  AdamW all(refs, o);
+  for (int s = 0; s < 2; ++s) {
+    for (size_t i = 0; i < sizes.size(); ++i)
+      if (i != 2) together[i].set_grad(grads[i] * double(s + 1));
+    all.step();
+  }
+  for (size_t i = 0; i < sizes.size(); ++i) {
+    Tensor alone = init[i].clone().set_requires_grad();
+    AdamW one({{"p", alone}}, o);
+    for (int s = 0; s < 2 && i != 2; ++s) {
+      alone.set_grad(grads[i] * double(s + 1));
+      one.step();
+    }
+    const size_t bytes = size_t(sizes[i]) * dtype_size(alone.dtype());
+    EXPECT_EQ(std::memcmp(alone.raw_data(), together[i].raw_data(), bytes), 0) << "parameter " << i;
+  }
+  omp_set_num_threads(saved);
 }
