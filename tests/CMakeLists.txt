@@ -24,4 +24,8 @@ if(WMVS_BUILD_BENCHMARKS)
     add_executable(${name} ${src})
     target_link_libraries(${name} PRIVATE wmvs_train wmvs_data wmvs_deploy wmvs_nn wmvs_core)
   endforeach()
+  # Preloaded by tests/bench/region_profile.py to time the OpenMP parallel regions of a benchmark.
+  add_library(omp_region_timer SHARED ${CMAKE_CURRENT_SOURCE_DIR}/bench/omp_region_timer.cpp)
+  target_link_libraries(omp_region_timer PRIVATE ${CMAKE_DL_LIBS})
+  set_target_properties(omp_region_timer PROPERTIES LIBRARY_OUTPUT_DIRECTORY ${CMAKE_CURRENT_BINARY_DIR})
 endif()
