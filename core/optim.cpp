@@ -431,7 +431,9 @@ namespace detail {
 
 void AdamBase::step() {
   thread_local std::vector<AdamItem> items;  // reused: no allocation per step once warm
+  thread_local std::vector<Tensor> grads;    // keeps alive the contiguous copies of strided gradients
   items.clear();
+  grads.clear();
   int64_t total = 0;
   for (size_t i = 0; i < params_.size(); ++i) {
     Tensor g = grad_of(i);
@@ -447,12 +449,14 @@ void AdamBase::step() {
     const Tensor& p = params_[i].param;
     items.push_back({p.dtype(), p.raw_data(), g.raw_data(), s.buffers[0].raw_data(), s.buffers[1].raw_data(),
                      p.numel(), c});
+    grads.push_back(std::move(g));
     total += p.numel();
   }
   with_flag(!decoupled_ && opt_.weight_decay != 0, [&](auto l2) {
     with_flag(decoupled_ && opt_.weight_decay != 0,
               [&](auto dec) { adam_update_all<decltype(l2)::value, decltype(dec)::value>(items, total); });
   });
+  grads.clear();
   ++step_count_;
 }
 

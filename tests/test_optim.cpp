@@ -482,3 +482,39 @@ TEST(AdamW, ManyParametersInOneStepEqualEachOnItsOwn) {
   }
   omp_set_num_threads(saved);
 }
+
+TEST(AdamW, StridedGradientsOfSeveralParametersStayValidUntilTheUpdate) {
+  // Hand-set strided gradients are made contiguous for the step; each copy must live until the update
+  // that reads it, even while the next parameter's copy is being made.
+  Rng rng(5);
+  const std::vector<int64_t> rows = {300, 300, 300};
+  std::vector<Tensor> init, grads_t;
+  for (int64_t r : rows) {
+    init.push_back(Tensor::randn({r, 200}, rng));
+    grads_t.push_back(Tensor::randn({200, r}, rng));  // its transpose is the (r,200) gradient, strided
+  }
+  const AdamWOptions o{.lr = 1e-2, .weight_decay = 0.1};
+  auto run = [&](bool strided) {
+    std::vector<Tensor> ps;
+    std::vector<ParamRef> refs;
+    for (size_t i = 0; i < rows.size(); ++i) {
+      ps.push_back(init[i].clone().set_requires_grad());
+      std::string name = "p";
+      name += std::to_string(i);
+      refs.push_back({name, ps.back()});
+    }
+    AdamW opt(refs, o);
+    for (size_t i = 0; i < rows.size(); ++i) {
+      Tensor g = grads_t[i].transpose(0, 1);
+      ps[i].set_grad(strided ? g : g.contiguous());
+    }
+    opt.step();
+    return ps;
+  };
+  std::vector<Tensor> a = run(true), b = run(false);
+  for (size_t i = 0; i < rows.size(); ++i) {
+    EXPECT_TRUE(a[i].is_contiguous());
+    EXPECT_EQ(std::memcmp(a[i].raw_data(), b[i].raw_data(), size_t(a[i].numel()) * sizeof(float)), 0)
+        << "parameter " << i;
+  }
+}
