@@ -3,7 +3,8 @@
 // blocks back to glibc would return them to the OS and every step would page-fault them in again, which
 // is very expensive on these VMs. Freed blocks are kept in per-size free lists and reused instead. Blocks of
 // 64 KB and more are carved from 2 MB-aligned mappings advised for transparent huge pages: a training step
-// touches ~100 MB of activations, gradients and optimizer state, far more than the 4 KB-page TLB reach.
+// touches ~160 MB of activations, gradients and optimizer state (the encoder benchmark at batch 64), far more
+// than the 4 KB-page TLB reach.
 #include <cstddef>
 #include <cstdint>
 #include <memory>

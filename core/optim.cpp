@@ -389,9 +389,8 @@ void adam_chunk_f32(float* __restrict p, const float* __restrict g, float* __res
 
 // One parameter's flat data, gradient and moments, and its coefficients for this step.
 struct AdamItem {
-  DType dtype;
   void* p;
-  const void* g;
+  Tensor grad;  // held, not just pointed at: a strided gradient's contiguous copy lives only here
   void *m, *v;
   int64_t n;
   AdamCoeffs c;
@@ -408,10 +407,10 @@ void adam_update_all(const std::vector<AdamItem>& items, int64_t total) {
       const int64_t lo = std::max(b, base) - base, hi = std::min(e, base + it.n) - base;
       base += it.n;
       if (lo >= hi) continue;
-      WM_DISPATCH(it.dtype, T, {
+      WM_DISPATCH(it.grad.dtype(), T, {  // the parameter's dtype (grad_of checks)
         const AdamConsts<T> k(it.c);
         T* p = static_cast<T*>(it.p);
-        const T* g = static_cast<const T*>(it.g);
+        const T* g = it.grad.data<T>();
         T *m = static_cast<T*>(it.m), *v = static_cast<T*>(it.v);
 #if defined(__AVX512F__)
         if constexpr (std::is_same_v<T, float>)
@@ -431,9 +430,7 @@ namespace detail {
 
 void AdamBase::step() {
   thread_local std::vector<AdamItem> items;  // reused: no allocation per step once warm
-  thread_local std::vector<Tensor> grads;    // keeps alive the contiguous copies of strided gradients
   items.clear();
-  grads.clear();
   int64_t total = 0;
   for (size_t i = 0; i < params_.size(); ++i) {
     Tensor g = grad_of(i);
@@ -447,16 +444,15 @@ void AdamBase::step() {
     c.step_size = lr_ / (1.0 - std::pow(opt_.beta1, double(t)));
     c.bc2_sqrt = std::sqrt(1.0 - std::pow(opt_.beta2, double(t)));
     const Tensor& p = params_[i].param;
-    items.push_back({p.dtype(), p.raw_data(), g.raw_data(), s.buffers[0].raw_data(), s.buffers[1].raw_data(),
-                     p.numel(), c});
-    grads.push_back(std::move(g));
+    items.push_back(
+        {p.raw_data(), std::move(g), s.buffers[0].raw_data(), s.buffers[1].raw_data(), p.numel(), c});
     total += p.numel();
   }
   with_flag(!decoupled_ && opt_.weight_decay != 0, [&](auto l2) {
     with_flag(decoupled_ && opt_.weight_decay != 0,
               [&](auto dec) { adam_update_all<decltype(l2)::value, decltype(dec)::value>(items, total); });
   });
-  grads.clear();
+  items.clear();  // releases the gradient copies
   ++step_count_;
 }
 
