@@ -58,8 +58,8 @@ Tensor Policy::forward(const Tensor& z, const Tensor& z_g, const Tensor& q_hist)
   const Tensor tokens = concat({p_z->forward(z).unsqueeze(1), p_g->forward(z_g).unsqueeze(1),
                                 p_e->forward(sub(z, z_g)).unsqueeze(1), p_q->forward(proprio->q(q_hist))},
                                1);
-  const Tensor x = layers->forward(pos->forward(tokens));                          // (B, 3 + h+1, D), no mask
-  return proprio->action_from_unit(head->forward(norm->forward(x.select(1, 0))));  // (B, action_dim)
+  const Tensor x0 = layers->forward_row(pos->forward(tokens), 0);      // token 0 of (B, 3 + h+1, D), no mask
+  return proprio->action_from_unit(head->forward(norm->forward(x0)));  // (B, action_dim)
 }
 
 }  // namespace wm::nn

@@ -21,6 +21,29 @@ Tensor MultiheadAttention::forward(const Tensor& x, bool causal, const Tensor& k
   return out->forward(self_attention_qkv(qkv->forward(x), heads, causal, key_padding_mask));
 }
 
+Tensor MultiheadAttention::forward_row(const Tensor& x, int64_t row, bool causal,
+                                       const Tensor& key_padding_mask) const {
+  if (x.dim() != 3 || x.size(2) != dim)
+    throw std::invalid_argument("MultiheadAttention: expected (B,T," + std::to_string(dim) + "), got " +
+                                x.shape().str());
+  const int64_t B = x.size(0), T = x.size(1), Dh = dim / heads;
+  if (row < 0 || row >= T)
+    throw std::invalid_argument("MultiheadAttention::forward_row: row " + std::to_string(row) + " of " +
+                                x.shape().str());
+  // A causal query at `row` sees keys 0..row: those are the only keys passed, so no mask is needed.
+  const int64_t keys = causal ? row + 1 : T;
+  // (B,T,3,H,Dh): q | k | v, head h in columns [h·Dh, (h+1)·Dh) of each.
+  const Tensor qkv_all = qkv->forward(x).view({B, T, 3, heads, Dh});
+  auto part = [&](int which, int64_t start, int64_t len) {  // -> (B,H,len,Dh) view
+    return qkv_all.select(2, which).narrow(1, start, len).permute({0, 2, 1, 3});
+  };
+  const Tensor q = part(0, row, 1), k = part(1, 0, keys), v = part(2, 0, keys);
+  const Tensor mask = key_padding_mask.defined() ? key_padding_mask.narrow(1, 0, keys) : Tensor();
+  // (B,H,1,Dh) laid out as (B,1,H,Dh): the merge of the heads is a free view.
+  const Tensor o = scaled_dot_product_attention(q, k, v, false, mask);
+  return out->forward(o.permute({0, 2, 1, 3}).reshape({B, dim}));  // (B,D)
+}
+
 TransformerEncoderLayer::TransformerEncoderLayer(const TransformerConfig& cfg, Rng& rng)
     : causal(cfg.causal) {
   norm1 = register_module("norm1", std::make_shared<LayerNorm>(cfg.dim));
@@ -35,6 +58,13 @@ Tensor TransformerEncoderLayer::forward(const Tensor& x, const Tensor& key_paddi
   return add(h, ff2->forward(gelu(ff1->forward(norm2->forward(h)))));
 }
 
+Tensor TransformerEncoderLayer::forward_row(const Tensor& x, int64_t row,
+                                            const Tensor& key_padding_mask) const {
+  Tensor h =
+      add(x.select(1, row), attn->forward_row(norm1->forward(x), row, causal, key_padding_mask));  // (B,D)
+  return add(h, ff2->forward(gelu(ff1->forward(norm2->forward(h)))));
+}
+
 TransformerEncoder::TransformerEncoder(const TransformerConfig& cfg_, Rng& rng) : cfg(cfg_) {
   if (cfg.layers <= 0) throw std::invalid_argument("TransformerEncoder: layers must be positive");
   for (int i = 0; i < cfg.layers; ++i)
@@ -45,6 +75,12 @@ Tensor TransformerEncoder::forward(const Tensor& x, const Tensor& key_padding_ma
   Tensor h = x;
   for (auto& layer : layers) h = layer->forward(h, key_padding_mask);
   return h;
+}
+
+Tensor TransformerEncoder::forward_row(const Tensor& x, int64_t row, const Tensor& key_padding_mask) const {
+  Tensor h = x;
+  for (size_t i = 0; i + 1 < layers.size(); ++i) h = layers[i]->forward(h, key_padding_mask);
+  return layers.back()->forward_row(h, row, key_padding_mask);
 }
 
 }  // namespace wm::nn

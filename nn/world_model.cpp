@@ -132,8 +132,8 @@ TemporalEncoder::TemporalEncoder(const WorldModelConfig& cfg_, Rng& rng) : cfg(c
 }
 
 Tensor TemporalEncoder::encode_tokens(const Tensor& tokens) const {
-  Tensor x = layers->forward(pos->forward(tok->forward(tokens)));  // (B,L,D)
-  return norm->forward(x.select(1, x.size(1) - 1));
+  const Tensor x = pos->forward(tok->forward(tokens));  // (B,L,D)
+  return norm->forward(layers->forward_row(x, x.size(1) - 1));
 }
 
 Tensor TemporalEncoder::forward(const Tensor& v, const Tensor& q, const Tensor& a_prev,

@@ -75,6 +75,51 @@ TEST(Modules, AttentionAndTransformerGradients) {
   EXPECT_TRUE(gradcheck([&] { return enc.forward(x); }, with(params_of(enc), x)));
 }
 
+// forward_row computes only what one token reads; it must be the full stack's row, in value and in every
+// gradient, for causal and bidirectional stacks, any row, and with padded keys.
+TEST(Modules, TransformerRowEqualsTheSelectedRowOfTheFullStack) {
+  for (bool causal : {true, false}) {
+    Rng rng(causal ? 21 : 22);
+    TransformerEncoder enc({8, 2, 12, 3, causal}, rng);
+    enc.to(DType::F64);
+    const int64_t B = 3, T = 5;
+    Tensor x = leaf({B, T, 8}, 23);
+    Tensor pad = Tensor::zeros({B, T}, DType::F64);
+    {
+      NoGradGuard ng;
+      pad.narrow(0, 1, 1).narrow(1, 1, 1).fill_(1.0);  // sample 1 does not attend key 1
+    }
+    for (const Tensor& mask : {Tensor(), pad}) {
+      for (int64_t row : {int64_t(0), int64_t(2), T - 1}) {
+        Tensor w = Tensor::randn({B, 8}, rng, DType::F64);  // a loss that weighs every output element
+        auto grads = [&](const Tensor& out) {
+          for (Tensor& p : enc.parameters()) p.clear_grad();
+          x.clear_grad();
+          sum(mul(out, w)).backward();
+          std::vector<std::vector<double>> g;
+          for (Tensor& p : enc.parameters()) g.push_back(p.grad().to_vector());
+          g.push_back(x.grad().to_vector());
+          return g;
+        };
+        const Tensor full = enc.forward(x, mask).select(1, row);
+        const Tensor part = enc.forward_row(x, row, mask);
+        ASSERT_EQ(part.shape(), full.shape());
+        const std::vector<double> a = full.to_vector(), b = part.to_vector();
+        for (size_t i = 0; i < a.size(); ++i)
+          EXPECT_NEAR(a[i], b[i], 1e-12) << "causal " << causal << " row " << row;
+        const auto ga = grads(full), gb = grads(part);
+        ASSERT_EQ(ga.size(), gb.size());
+        for (size_t k = 0; k < ga.size(); ++k)
+          for (size_t i = 0; i < ga[k].size(); ++i)
+            EXPECT_NEAR(ga[k][i], gb[k][i], 1e-12)
+                << "causal " << causal << " row " << row << " tensor " << k;
+      }
+    }
+    EXPECT_TRUE(gradcheck([&] { return enc.forward_row(x, 1, pad); }, with(params_of(enc), x)));
+    EXPECT_THROW(enc.forward_row(x, T), std::invalid_argument);
+  }
+}
+
 TEST(Modules, CausalEncoderIgnoresTheFuture) {
   Rng rng(9);
   TransformerEncoder enc({16, 4, 32, 2, true}, rng);
