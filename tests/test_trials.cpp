@@ -164,8 +164,16 @@ TEST(TrialsCli, TinyRunWritesTheReportLogsAndFigures) {
     last = nlohmann::json::parse(line);
     if (!last.contains("summary")) {
       ++cycles;
-      for (const char* k : {"t", "e_corner", "e_tag", "translation_mm", "rotation_deg", "d_hat", "reliable"})
+      for (const char* k :
+           {"t", "e_corner", "e_tag", "translation_mm", "rotation_deg", "d_hat", "e_hat", "reliable"})
         EXPECT_TRUE(last.contains(k)) << k << ": " << line;
+      // d(ê) is the RMS of the logged ê.
+      if (last["d_hat"].is_number()) {
+        ASSERT_TRUE(last["e_hat"].is_array() && last["e_hat"].size() == 4) << line;
+        double sq = 0;
+        for (const auto& c : last["e_hat"]) sq += double(c) * double(c);
+        EXPECT_NEAR(double(last["d_hat"]), std::sqrt(sq / 4), 1e-5 * (1 + double(last["d_hat"]))) << line;
+      }
     }
   }
   ASSERT_TRUE(last.contains("summary"));

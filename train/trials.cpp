@@ -293,6 +293,9 @@ TrialResult run_trial(const TrialsConfig& cfg, const TrialMethod& method, const 
     res.commands.push_back(r.command);
     // Progress consistency is the learned controller's d(ê); a baseline has no learned error.
     res.series.learned_error.push_back(r.update ? r.update->d_hat : kNaN);
+    std::array<double, 4> e_hat{kNaN, kNaN, kNaN, kNaN};
+    if (r.update) std::copy(r.update->e_hat.begin(), r.update->e_hat.end(), e_hat.begin());
+    res.e_hat.push_back(e_hat);  // per component: which one holds d(ê) up near the goal
     // The simulator's true joints at this frame (ground truth for the TCP error only). The clock has not
     // moved since the frame was grabbed, so this read does not advance the simulated arm.
     const JointVector q_true = rig.sim_robot().read_state().q;
@@ -386,6 +389,10 @@ std::string trial_jsonl(const TrialResult& r) {
                            {"tcp_translation_mm", k < r.tcp.size() ? num(r.tcp[k].translation_mm) : nullptr},
                            {"tcp_rotation_deg", k < r.tcp.size() ? num(r.tcp[k].rotation_deg) : nullptr},
                            {"d_hat", at(r.series.learned_error)},
+                           {"e_hat", k < r.e_hat.size() && std::isfinite(r.e_hat[k][0])
+                                         ? nlohmann::json{num(r.e_hat[k][0]), num(r.e_hat[k][1]),
+                                                          num(r.e_hat[k][2]), num(r.e_hat[k][3])}
+                                         : nlohmann::json(nullptr)},
                            {"reliable", bool(r.reliable[k])}};
     out += line.dump() + "\n";
   }

@@ -7,6 +7,7 @@
 // and can only say "stop". A trial ends when the stopping supervisor says so, at the max duration, when the
 // runtime stops itself for safety (the cause is recorded), or on Ctrl-C (the interrupted trial is dropped).
 // The report (report.md / report.json, per-trial JSON lines, PNG figures) follows Table II and Figs. 3–5.
+#include <array>
 #include <atomic>
 #include <functional>
 #include <memory>
@@ -66,9 +67,10 @@ struct TrialResult {
   std::vector<double> t;                      // s, simulated time of each control cycle
   std::vector<char> reliable;                 // the tracker's estimate, as the controller logged it
   std::vector<deploy::JointVector> commands;  // rad/s, CycleRecord.command of each cycle
-  TrialSeries series;                   // the evaluator's errors + learned_error = the controller's d(ê)
-  std::vector<TcpError> tcp;            // FK ground truth per cycle
-  std::optional<TrialMetrics> metrics;  // tag mode, when the trial has a valid initial frame
+  TrialSeries series;  // the evaluator's errors + learned_error = the controller's d(ê)
+  std::vector<std::array<double, 4>> e_hat;  // the controller's ê per cycle (σ units); NaN for a baseline
+  std::vector<TcpError> tcp;                 // FK ground truth per cycle
+  std::optional<TrialMetrics> metrics;       // tag mode, when the trial has a valid initial frame
   std::string metrics_error;
   std::optional<TagCorners> goal_corners, initial_corners, best_corners;
   int64_t best_step = -1;  // t★ (tag mode) or the minimum TCP translation error's step
@@ -122,7 +124,8 @@ TrialResult run_trial(const TrialsConfig& cfg, const deploy::FrozenModel& model,
                       const std::atomic<bool>& interrupt, const TrialHooks& hooks = {});
 
 // Per-cycle log: one JSON object per control cycle ({"t", "e_corner" (null without corners), "e_tag",
-// "translation_mm", "rotation_deg", "tcp_translation_mm", "tcp_rotation_deg", "d_hat", "reliable"}), then
+// "translation_mm", "rotation_deg", "tcp_translation_mm", "tcp_rotation_deg", "d_hat", "e_hat" ([Δx, Δy,
+// Δlog s, Δθ] in σ units, null without a learned error), "reliable"}), then
 // one line {"summary": trial_summary_json(result)}.
 std::string trial_jsonl(const TrialResult& result);
 nlohmann::json trial_summary_json(const TrialResult& result);
