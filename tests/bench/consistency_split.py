@@ -5,7 +5,10 @@ Reads the per-trial logs of `wmvs trials` (trials/<k>.jsonl) and, per trial, spl
 corners at the first frame whose E_corner is within FACTOR times the trial's best E_corner: the approach
 before it, the settling phase from it on. For the whole trial and for each part it prints the Spearman rho
 between d(e^) and E_tag after the same 5-frame moving average (full windows, average ranks for ties) that
-SPEC section 8 uses, so the "whole" column reproduces the report's per-trial values.
+SPEC section 8 uses, so the "whole" column reproduces the report's per-trial values. A second table gives,
+per component of the controller's e^ (sigma units), its RMS over the settling frames and its mean
+frame-to-frame change there, averaged over the trials: which component sets the floor and the jitter of
+d(e^) near the goal.
 
   tests/bench/consistency_split.py runs/demo/trials/stage2/trials [--factor 2]
 """
@@ -64,9 +67,10 @@ def main():
     if not paths:
         sys.exit(f"consistency_split: no *.jsonl trial logs in {args.trials_dir}")
     paths.sort(key=lambda p: int(os.path.basename(p).split(".")[0]))
-    print(f"| trial | frames | approach | settling | rho whole | rho approach | rho settling |")
+    print("| trial | frames | approach | settling | rho whole | rho approach | rho settling |")
     print("|---:|---:|---:|---:|---:|---:|---:|")
     cols = {"whole": [], "approach": [], "settling": []}
+    settle_rms, settle_step = [], []  # per trial: 4 components each
     for path in paths:
         with open(path) as f:
             lines = [json.loads(line) for line in f if line.strip()]
@@ -83,6 +87,11 @@ def main():
         whole = spearman(ds, es)
         approach = spearman(ds[:cut], es[:cut]) if cut >= 3 else None
         settling = spearman(ds[cut:], es[cut:]) if len(ds) - cut >= 3 else None
+        e_hat = [l.get("e_hat") for l in frames[split:]]
+        if len(e_hat) >= 2 and all(isinstance(v, list) and len(v) == 4 for v in e_hat):
+            settle_rms.append([math.sqrt(sum(v[c] ** 2 for v in e_hat) / len(e_hat)) for c in range(4)])
+            settle_step.append([sum(abs(b[c] - a[c]) for a, b in zip(e_hat, e_hat[1:])) / (len(e_hat) - 1)
+                                for c in range(4)])
         for k, v in (("whole", whole), ("approach", approach), ("settling", settling)):
             if v is not None:
                 cols[k].append(v)
@@ -91,6 +100,13 @@ def main():
     print(f"| **mean** | | | | **{fmt(statistics.mean(cols['whole']) if cols['whole'] else None)}** | "
           f"**{fmt(statistics.mean(cols['approach']) if cols['approach'] else None)}** | "
           f"**{fmt(statistics.mean(cols['settling']) if cols['settling'] else None)}** |")
+    if settle_rms:
+        mean = lambda rows, c: statistics.mean(r[c] for r in rows)
+        print(f"\nSettling frames, mean over {len(settle_rms)} trials (sigma units):\n")
+        print("| e^ component | dx | dy | dlog s | dtheta |")
+        print("|---|---:|---:|---:|---:|")
+        print("| RMS | " + " | ".join(f"{mean(settle_rms, c):.3f}" for c in range(4)) + " |")
+        print("| mean frame-to-frame change | " + " | ".join(f"{mean(settle_step, c):.4f}" for c in range(4)) + " |")
 
 
 if __name__ == "__main__":
