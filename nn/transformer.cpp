@@ -2,6 +2,7 @@
 
 #include "core/ops/attention.h"
 #include "core/ops/elementwise.h"
+#include "core/ops/matmul.h"
 
 namespace wm::nn {
 
@@ -32,12 +33,16 @@ Tensor MultiheadAttention::forward_row(const Tensor& x, int64_t row, bool causal
                                 x.shape().str());
   // A causal query at `row` sees keys 0..row: those are the only keys passed, so no mask is needed.
   const int64_t keys = causal ? row + 1 : T;
-  // (B,T,3,H,Dh): q | k | v, head h in columns [h·Dh, (h+1)·Dh) of each.
-  const Tensor qkv_all = qkv->forward(x).view({B, T, 3, heads, Dh});
-  auto part = [&](int which, int64_t start, int64_t len) {  // -> (B,H,len,Dh) view
-    return qkv_all.select(2, which).narrow(1, start, len).permute({0, 2, 1, 3});
+  // The query of `row` alone, and keys | values of the rows it sees, from the matching rows of the fused
+  // projection's weight (q | k | v, head h in columns [h·Dh, (h+1)·Dh) of each).
+  auto bias_rows = [&](int64_t start, int64_t len) {
+    return qkv->bias.defined() ? qkv->bias.narrow(0, start, len) : Tensor();
   };
-  const Tensor q = part(0, row, 1), k = part(1, 0, keys), v = part(2, 0, keys);
+  const Tensor q_row = linear(x.select(1, row), qkv->weight.narrow(0, 0, dim), bias_rows(0, dim));
+  const Tensor kv = linear(x.narrow(1, 0, keys), qkv->weight.narrow(0, dim, 2 * dim), bias_rows(dim, 2 * dim))
+                        .view({B, keys, 2, heads, Dh});
+  const Tensor q = q_row.view({B, 1, heads, Dh}).permute({0, 2, 1, 3});  // (B,H,1,Dh)
+  const Tensor k = kv.select(2, 0).permute({0, 2, 1, 3}), v = kv.select(2, 1).permute({0, 2, 1, 3});
   const Tensor mask = key_padding_mask.defined() ? key_padding_mask.narrow(1, 0, keys) : Tensor();
   // (B,H,1,Dh) laid out as (B,1,H,Dh): the merge of the heads is a free view.
   const Tensor o = scaled_dot_product_attention(q, k, v, false, mask);

@@ -13,8 +13,9 @@ class MultiheadAttention : public Module {
   MultiheadAttention(int64_t dim, int heads, Rng& rng);
   // x (B,T,D) -> (B,T,D). key_padding_mask: undefined or (B,T), nonzero = padded key.
   Tensor forward(const Tensor& x, bool causal, const Tensor& key_padding_mask = Tensor()) const;
-  // The output at token `row` only: x (B,T,D) -> (B,D) = forward(x).select(1, row). Every token's keys and
-  // values are projected; the query, attention and output projection are computed for `row` alone.
+  // The output at token `row` only: x (B,T,D) -> (B,D) = forward(x).select(1, row). Keys and values are
+  // projected for the tokens `row` attends (all, or 0..row when causal); the query, attention and output
+  // projection for `row` alone.
   Tensor forward_row(const Tensor& x, int64_t row, bool causal,
                      const Tensor& key_padding_mask = Tensor()) const;
   int64_t dim;
