@@ -60,6 +60,10 @@ TransformerEncoderLayer::TransformerEncoderLayer(const TransformerConfig& cfg, R
 
 Tensor TransformerEncoderLayer::forward(const Tensor& x, const Tensor& key_padding_mask) const {
   Tensor h = add(x, attn->forward(norm1->forward(x), causal, key_padding_mask));
+  return with_feed_forward(h);
+}
+
+Tensor TransformerEncoderLayer::with_feed_forward(const Tensor& h) const {
   return add(h, ff2->forward(gelu(ff1->forward(norm2->forward(h)))));
 }
 
@@ -67,7 +71,7 @@ Tensor TransformerEncoderLayer::forward_row(const Tensor& x, int64_t row,
                                             const Tensor& key_padding_mask) const {
   Tensor h =
       add(x.select(1, row), attn->forward_row(norm1->forward(x), row, causal, key_padding_mask));  // (B,D)
-  return add(h, ff2->forward(gelu(ff1->forward(norm2->forward(h)))));
+  return with_feed_forward(h);
 }
 
 TransformerEncoder::TransformerEncoder(const TransformerConfig& cfg_, Rng& rng) : cfg(cfg_) {

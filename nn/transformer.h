@@ -42,6 +42,9 @@ class TransformerEncoderLayer : public Module {
   std::shared_ptr<LayerNorm> norm1, norm2;
   std::shared_ptr<MultiheadAttention> attn;
   std::shared_ptr<Linear> ff1, ff2;
+
+ private:
+  Tensor with_feed_forward(const Tensor& h) const;  // h + ff2(gelu(ff1(norm2(h)))), h (…,D)
 };
 
 class TransformerEncoder : public Module {
