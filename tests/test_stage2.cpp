@@ -23,6 +23,7 @@
 #include "train/stage1.h"
 #include "train/stage2.h"
 #include "train/stage2_eval.h"
+#include "train/stage2_latent_cache.h"
 #include "train/stage2_loss.h"
 
 using namespace wm;
@@ -485,6 +486,54 @@ TEST(Stage2Frozen, WorldModelBitIdenticalAfterTrainingSteps) {
   for (const NamedTensor& t : wm->state_dict())
     EXPECT_EQ(t.tensor.contiguous().to_floats(), before[i++]) << t.name;
   EXPECT_NE(pi.head->weight.to_floats(), head0);
+}
+
+// The latents Stage 2 trains on come from a cache built once; they must be the frozen world model's on the
+// batch itself, and the cache must refuse what it does not hold (hindsight goals, shifts, other windows).
+TEST(Stage2LatentCache, LatentsAreTheWorldModelsOnTheBatchAndOnlyLoggedWindowsAreCovered) {
+  nn::WorldModel wm(tiny_model(), 3);
+  wm.freeze();
+  wm.eval();
+  nn::Policy pi(tiny_policy(), 4);
+  const Stage2LatentCache cache(wm, train_set(), 7);  // 7: batches cross trajectory boundaries
+  EXPECT_EQ(cache.windows(), int64_t(train_set().all_windows().size()));
+  EXPECT_EQ(cache.bytes(), (cache.windows() + int64_t(train_set().trajectories.size())) * 16 * 4);
+  const auto batches = epoch_batches(train_set(), 8, 4, 1, 0);
+  ASSERT_GE(batches.size(), 3u);
+  for (size_t i = 0; i < 3; ++i) {
+    ASSERT_TRUE(cache.covers(batches[i]));
+    const WindowBatch b = make_batch(train_set(), batches[i], 10);
+    const Stage2Latents direct = stage2_latents(wm, b), cached = cache.gather(batches[i]);
+    ASSERT_EQ(cached.z_t.shape(), direct.z_t.shape());
+    ASSERT_EQ(cached.z_g.shape(), direct.z_g.shape());
+    const std::vector<float> zt = direct.z_t.to_floats(), zt_c = cached.z_t.to_floats();
+    const std::vector<float> zg = direct.z_g.to_floats(), zg_c = cached.z_g.to_floats();
+    for (size_t k = 0; k < zt.size(); ++k) ASSERT_NEAR(zt_c[k], zt[k], 1e-5 * (1 + std::abs(zt[k]))) << k;
+    for (size_t k = 0; k < zg.size(); ++k) ASSERT_NEAR(zg_c[k], zg[k], 1e-5 * (1 + std::abs(zg[k]))) << k;
+    // The batch made without images, on the cached latents, gives the loss of the batch with images.
+    const WindowBatch lean = make_batch(train_set(), batches[i], 10, /*with_images=*/false);
+    EXPECT_FALSE(lean.images.defined());
+    const Stage2LossConfig cfg;
+    EXPECT_NEAR(stage2_forward(wm, pi, lean, cfg, &cached).loss.item(),
+                stage2_forward(wm, pi, b, cfg).loss.item(), 1e-5);
+    EXPECT_THROW(stage2_forward(wm, pi, lean, cfg), std::invalid_argument);
+  }
+  bool hindsight_seen = false;
+  for (const auto& batch : epoch_batches(train_set(), 8, 4, 1, 0, /*hindsight_probability=*/1.0)) {
+    hindsight_seen = true;
+    EXPECT_FALSE(cache.covers(batch));
+    EXPECT_THROW(cache.gather(batch), std::invalid_argument);
+  }
+  EXPECT_TRUE(hindsight_seen);
+  std::vector<WindowRef> shifted = batches[0];
+  shifted.back().goal_shift_y = 1;
+  EXPECT_FALSE(cache.covers(shifted));
+  std::vector<WindowRef> outside = batches[0];
+  outside[0].t = int32_t(train_set().trajectories[size_t(outside[0].traj)].frames - 1);  // no t+1 frame
+  EXPECT_FALSE(cache.covers(outside));
+  outside[0] = {int32_t(train_set().trajectories.size()), 0, -1};
+  EXPECT_FALSE(cache.covers(outside));
+  EXPECT_FALSE(cache.covers({}));
 }
 
 // Nothing but model inputs and labels reaches the Stage 2 loss: poisoning every other field of the feature

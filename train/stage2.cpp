@@ -2,10 +2,12 @@
 
 #include <omp.h>
 
+#include <chrono>
 #include <cmath>
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
+#include <optional>
 
 #include "core/autograd.h"
 #include "core/fnv1a.h"
@@ -13,6 +15,7 @@
 #include "train/plot.h"
 #include "train/proprio_stats.h"
 #include "train/stage2_eval.h"
+#include "train/stage2_latent_cache.h"
 
 namespace wm::train {
 
@@ -144,14 +147,27 @@ Sets open_data(const Stage2Config& cfg, const StageRunOptions& run) {
 class Stage2Task : public TrainingTask {
  public:
   Stage2Task(const nn::WorldModel& wm, nn::Policy& policy, const TrajectorySet& train,
-             const TrajectorySet& val, const Stage2Config& cfg)
-      : wm_(wm), policy_(policy), train_(train), val_(val), cfg_(cfg), batches_(train, cfg.loop) {}
+             const TrajectorySet& val, const Stage2Config& cfg, bool show_progress)
+      : wm_(wm), policy_(policy), train_(train), val_(val), cfg_(cfg), batches_(train, cfg.loop) {
+    // Hindsight goals and shifts change the world model's input every epoch; then the training latents are
+    // computed per batch (a cache would rarely cover one). Validation always reads the windows as logged.
+    const bool cache_train = cfg.loop.hindsight_goals == 0 && cfg.loop.shift_cells == 0;
+    const auto start = std::chrono::steady_clock::now();
+    if (cache_train) train_cache_.emplace(wm, train, cfg.loop.validation_batch);
+    val_cache_.emplace(wm, val, cfg.loop.validation_batch);
+    if (show_progress)
+      std::fprintf(stderr,
+                   "stage2: frozen world model latents of %lld %s windows cached (%.1f MB) in %.1f s\n",
+                   (long long)((cache_train ? train_cache_->windows() : 0) + val_cache_->windows()),
+                   cache_train ? "training and validation" : "validation",
+                   double((cache_train ? train_cache_->bytes() : 0) + val_cache_->bytes()) / 1e6,
+                   std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count());
+  }
   nn::Module& trained_module() override { return policy_; }
   int64_t batches_per_epoch() const override { return batches_.size(); }
 
   Tensor loss(int64_t epoch, int64_t i, Scalars& terms) override {
-    const WindowBatch b = make_batch(train_, batches_.get(epoch, i), wm_.cfg.history);
-    const Stage2Outputs o = stage2_forward(wm_, policy_, b, cfg_.loss);
+    const Stage2Outputs o = forward(train_cache_, batch(train_cache_, train_, batches_.get(epoch, i)));
     terms = {{"l_bc", o.l_bc.item()},
              {"l_next", o.l_next.item()},
              {"l_contract", o.l_contract.item()},
@@ -166,8 +182,8 @@ class Stage2Task : public TrainingTask {
     double bc = 0, next = 0, contract = 0, near = 0, n = 0, n_next = 0, n_cur = 0, mae_next = 0,
            contracting = 0;
     for (const auto& w : ordered_batches(val_, cfg_.loop.validation_batch)) {
-      const WindowBatch b = make_batch(val_, w, wm_.cfg.history);
-      const Stage2Outputs o = stage2_forward(wm_, policy_, b, cfg_.loss);
+      const WindowBatch b = batch(val_cache_, val_, w);
+      const Stage2Outputs o = forward(val_cache_, b);
       const float *m0 = b.m_t.data<float>(), *m1 = b.m_tp1.data<float>();
       const Tensor e1 = o.e_hat_next.contiguous(), d = o.d_hat.contiguous();
       double pairs = 0, cur = 0;
@@ -197,11 +213,24 @@ class Stage2Task : public TrainingTask {
   }
 
  private:
+  // The batch of these windows: without images when the cache holds their latents (no frame is widened).
+  WindowBatch batch(const std::optional<Stage2LatentCache>& cache, const TrajectorySet& set,
+                    const std::vector<WindowRef>& windows) const {
+    return make_batch(set, windows, wm_.cfg.history, !(cache && cache->covers(windows)));
+  }
+  // Its loss terms, on the cached latents where the cache holds them.
+  Stage2Outputs forward(const std::optional<Stage2LatentCache>& cache, const WindowBatch& b) const {
+    if (!cache || !cache->covers(b.windows)) return stage2_forward(wm_, policy_, b, cfg_.loss);
+    const Stage2Latents z = cache->gather(b.windows);
+    return stage2_forward(wm_, policy_, b, cfg_.loss, &z);
+  }
+
   const nn::WorldModel& wm_;
   nn::Policy& policy_;
   const TrajectorySet &train_, &val_;
   const Stage2Config& cfg_;
   EpochBatches batches_;
+  std::optional<Stage2LatentCache> train_cache_, val_cache_;
 };
 
 }  // namespace
@@ -226,7 +255,7 @@ TrainResult train_stage2(const Stage2Config& cfg, const Stage2RunOptions& run) {
   nn::Policy policy(cfg.policy, cfg.loop.seed);
   // A resumed run reads the same statistics back from its checkpoint.
   if (cfg.policy.normalize_proprio) fit_policy_norm(policy, train);
-  Stage2Task task(*wm, policy, train, val, cfg);
+  Stage2Task task(*wm, policy, train, val, cfg, run.show_progress);
   TrainerOptions o;
   o.optim = cfg.optim, o.loop = cfg.loop;
   o.run_dir = run_dir(cfg.out, run, cfg.path);

@@ -37,6 +37,8 @@ Stage2Latents stage2_latents(const nn::WorldModel& wm, const WindowBatch& b) {
     throw std::invalid_argument("stage2: the batch has windows of " + std::to_string(L) +
                                 " tokens, the world model's history needs " +
                                 std::to_string(wm.cfg.tokens()));
+  if (!b.images.defined())
+    throw std::invalid_argument("stage2: the batch was made without images, so its latents must be given");
   NoGradGuard no_grad;
   Stage2Latents z;
   // Every distinct frame of the batch (t−h … t+1) and goal image through the frozen adapter: the t+1 frame

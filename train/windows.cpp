@@ -142,7 +142,8 @@ std::vector<WindowRef> TrajectorySet::all_windows() const {
   return w;
 }
 
-WindowBatch make_batch(const TrajectorySet& set, const std::vector<WindowRef>& windows, int history) {
+WindowBatch make_batch(const TrajectorySet& set, const std::vector<WindowRef>& windows, int history,
+                       bool with_images) {
   if (windows.empty()) throw std::invalid_argument("make_batch: no windows");
   WindowBatch b;
   b.B = int64_t(windows.size()), b.L = history + 1;
@@ -174,14 +175,14 @@ WindowBatch make_batch(const TrajectorySet& set, const std::vector<WindowRef>& w
     goal_rows[s] = it->second;
   }
   const int64_t U = int64_t(frame_list.size() + goal_list.size());
-  b.images = Tensor::empty({U, C, S, S});
-  float* img = b.images.data<float>();
-  for (size_t r = 0; r < frame_list.size(); ++r) {
+  if (with_images) b.images = Tensor::empty({U, C, S, S});
+  float* img = with_images ? b.images.data<float>() : nullptr;
+  for (size_t r = 0; with_images && r < frame_list.size(); ++r) {
     const Key& k = frame_list[r];
     const ModelData& d = set.trajectories[k[0]];
     widen_shifted(d.inputs.data() + int64_t(k[1]) * plane, img + int64_t(r) * plane, C, S, k[2], k[3]);
   }
-  for (size_t g = 0; g < goal_list.size(); ++g) {
+  for (size_t g = 0; with_images && g < goal_list.size(); ++g) {
     const Key& k = goal_list[g];
     const ModelData& d = set.trajectories[k[0]];
     const uint16_t* src = k[1] < 0 ? d.goal_input.data() : d.inputs.data() + int64_t(k[1]) * plane;

@@ -80,7 +80,10 @@ struct WindowBatch {
   std::vector<WindowRef> windows;
 };
 
-WindowBatch make_batch(const TrajectorySet& set, const std::vector<WindowRef>& windows, int history);
+// with_images = false leaves `images` undefined (the rows are still numbered): for a caller whose latents
+// come from elsewhere (Stage2LatentCache), so no frame is widened for nothing.
+WindowBatch make_batch(const TrajectorySet& set, const std::vector<WindowRef>& windows, int history,
+                       bool with_images = true);
 
 // The training order of one epoch: windows grouped in runs of `run` consecutive steps of one trajectory
 // (random phase per trajectory), the runs shuffled, then cut into batches of `batch`. A pure function of

@@ -3,6 +3,8 @@
 // → error head with gradients flowing through the frozen dynamics and error head into the policy, the four
 // loss terms, backward, AdamW on the policy. The same work as the "stage2" entry of
 // ../shared/anchors/torch_wmvs.py (random tensors shaped as its stage2_batch; nothing learns).
+// With --latents cached (or both) it times the step as `wmvs train` runs it: z_t and z_g gathered from the
+// Stage2LatentCache (computed once before training), so the frozen adapter and encoder do not run.
 #include <cstdio>
 
 #include "bench_common.h"
@@ -19,17 +21,23 @@ using namespace wm;
 int main(int argc, char** argv) {
   std::vector<int> batches = {16, 64};
   int warmup = 2, iters = 10, threads = 2;
+  std::string latents_mode = "full";
   for (int i = 1; i < argc; ++i) {
     std::string a = argv[i];
     if (a == "--help" || a == "-h") {
       std::printf(
           "usage: bench_stage2 [--batches 16,64] [--iters 10] [--warmup 2] [--threads 2]\n"
+          "                    [--latents full|cached|both]\n"
           "Times one Stage 2 train step of the paper-size policy on the frozen paper-size world model\n"
           "(frozen adapter + encoder forward, K = 3 imagined steps with gradients through dynamics and "
           "error\n"
           "head, backward, AdamW) on random batches and prints a Markdown table and a JSON line. Compare "
           "with\n"
-          "../shared/anchors/run_torch_anchor.sh --skip encoder stage1 deploy in the same sitting.\n");
+          "../shared/anchors/run_torch_anchor.sh --skip encoder stage1 deploy in the same sitting.\n"
+          "--latents cached: the step on latents computed beforehand, as `wmvs train` runs it (the frozen\n"
+          "world model's z_t, z_g come from its latent cache); compare with "
+          "tests/bench/torch_stage2_cached.py.\n"
+          "both: the full step, then the cached one.\n");
       return 0;
     } else if (a == "--batches" && i + 1 < argc) {
       batches = bench::parse_int_list(argv[++i]);
@@ -37,6 +45,13 @@ int main(int argc, char** argv) {
       iters = std::atoi(argv[++i]);
     } else if (a == "--warmup" && i + 1 < argc) {
       warmup = std::atoi(argv[++i]);
+    } else if (a == "--latents" && i + 1 < argc) {
+      latents_mode = argv[++i];
+      if (latents_mode != "full" && latents_mode != "cached" && latents_mode != "both") {
+        std::fprintf(stderr, "bench_stage2: --latents takes full, cached or both, not '%s'\n",
+                     latents_mode.c_str());
+        return 2;
+      }
     } else if (a == "--threads" && i + 1 < argc) {
       threads = std::atoi(argv[++i]);
     } else {
@@ -55,7 +70,9 @@ int main(int argc, char** argv) {
   const train::Stage2LossConfig loss_cfg;  // K = 3, ρ = 0.9, ε = 0.02, λ = 1, 1, 0.05
   const int64_t T = cfg.tokens(), C = cfg.in_channels, S = cfg.image_size;
   Rng rng(1);
-  std::printf("| batch | median ms | min ms | max ms | user s | sys s |\n|---:|---:|---:|---:|---:|---:|\n");
+  std::printf(
+      "| batch | step | median ms | min ms | max ms | user s | sys s "
+      "|\n|---:|---|---:|---:|---:|---:|---:|\n");
   std::string json = "{";
   for (int B : batches) {
     // The reference's stage2_batch: frames (B,T,C,S,S) = t-h..t, goal (B,C,S,S), q / a_prev / dt (B,T,·),
@@ -77,17 +94,23 @@ int main(int argc, char** argv) {
     b.dt_t = Tensor::full({B, 1}, 0.05);
     b.e_t = Tensor::randn({B, 4}, rng), b.e_tp1 = Tensor::randn({B, 4}, rng);
     b.m_t = Tensor::ones({B, 1}), b.m_tp1 = Tensor::ones({B, 1});
-    auto step = [&] {
-      opt.zero_grad();
-      const train::Stage2Outputs o = train::stage2_forward(wm, policy, b, loss_cfg);
-      o.loss.backward();
-      opt.step();
-    };
-    const bench::Timing t = bench::time_it(step, warmup, iters);
-    std::printf("| %d | %.1f | %.1f | %.1f | %.2f | %.2f |\n", B, t.median_ms, t.min_ms, t.max_ms, t.user_s,
-                t.sys_s);
-    json += (json.size() > 1 ? ", " : "") + std::string("\"stage2_step_ms_b") + std::to_string(B) +
-            "\": " + std::to_string(t.median_ms);
+    const train::Stage2Latents latents = train::stage2_latents(wm, b);
+    for (const bool on_cache : {false, true}) {
+      if (on_cache ? latents_mode == "full" : latents_mode == "cached") continue;
+      auto step = [&] {
+        opt.zero_grad();
+        const train::Stage2Outputs o =
+            train::stage2_forward(wm, policy, b, loss_cfg, on_cache ? &latents : nullptr);
+        o.loss.backward();
+        opt.step();
+      };
+      const bench::Timing t = bench::time_it(step, warmup, iters);
+      std::printf("| %d | %s | %.1f | %.1f | %.1f | %.2f | %.2f |\n", B, on_cache ? "cached" : "full",
+                  t.median_ms, t.min_ms, t.max_ms, t.user_s, t.sys_s);
+      json += (json.size() > 1 ? ", " : "") +
+              std::string(on_cache ? "\"stage2_cached_step_ms_b" : "\"stage2_step_ms_b") + std::to_string(B) +
+              "\": " + std::to_string(t.median_ms);
+    }
   }
   std::printf("%s, \"threads\": %d}\n", json.c_str(), threads);
   for (const NamedTensor& p : wm.named_parameters())
