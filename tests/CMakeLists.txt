@@ -12,7 +12,9 @@ if(WMVS_BUILD_TESTS)
     add_dependencies(${name} wmvs wmvs-servo)
     target_compile_definitions(${name} PRIVATE WMVS_SOURCE_DIR="${PROJECT_SOURCE_DIR}" WMVS_CLI="$<TARGET_FILE:wmvs>"
                                                WMVS_SERVO="$<TARGET_FILE:wmvs-servo>")
-    gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60)
+    # The tests of one executable share its scratch folder (<tmp>/wmvs_test_<name>… and fixtures built once
+    # per build), so `ctest -j N` runs them one at a time; different executables still run in parallel.
+    gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60 PROPERTIES RESOURCE_LOCK ${name})
   endforeach()
 endif()
 
