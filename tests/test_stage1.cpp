@@ -263,6 +263,61 @@ TEST(Stage1Loss, GradientMatchesFiniteDifferencesInFloat64) {
                                      {1e-6, 1e-7, 1e-4}));
 }
 
+// The next-latent target of window t is the encoder on frames t−h+1 … t+1; stage1_forward takes it from the
+// batch's window t+1 (same trajectory and shift; the goal does not matter) where there is one and encodes
+// the rest. Either way it must be the encoder on those frames.
+TEST(Stage1Loss, NextLatentTargetIsTheEncoderOnTheNextFramesWhetherReusedOrEncoded) {
+  const TrajectorySet& set = train_set();
+  nn::WorldModel model(tiny_model(), 6);
+  // Runs of 4 consecutive windows with hindsight goals and shifts, and a hand-made batch: window 3 and 4 of
+  // trajectory 0 with different goals (reused), window 6 whose successor is shifted (not reused), the
+  // shifted window 7, and a run's last window.
+  std::vector<std::vector<WindowRef>> batches = epoch_batches(set, 16, 4, 9, 1, 0.5, 2);
+  batches.resize(2);
+  WindowRef w6{0, 6, -1}, w7{0, 7, -1};
+  w7.shift_x = 1;
+  batches.push_back({{0, 3, -1}, {0, 4, 5}, w6, w7, {1, 2, -1}});
+  int64_t reused = 0, encoded = 0;
+  for (const auto& windows : batches) {
+    const WindowBatch b = make_batch(set, windows, 10);
+    const std::vector<int64_t> next = successor_windows(b);
+    for (int64_t s = 0; s < b.B; ++s) {
+      const WindowRef& w = windows[size_t(s)];
+      if (next[size_t(s)] < 0) {
+        ++encoded;
+        for (const WindowRef& o : windows)
+          EXPECT_FALSE(o.traj == w.traj && o.t == w.t + 1 && o.shift_x == w.shift_x &&
+                       o.shift_y == w.shift_y);
+        continue;
+      }
+      ++reused;
+      const WindowRef& n = windows[size_t(next[size_t(s)])];
+      EXPECT_EQ(n.traj, w.traj);
+      EXPECT_EQ(n.t, w.t + 1);
+      EXPECT_EQ(n.shift_x, w.shift_x);
+      EXPECT_EQ(n.shift_y, w.shift_y);
+    }
+    const Stage1Outputs o = stage1_forward(model, b, {});
+    NoGradGuard no_grad;
+    const Tensor v =
+        index_select(model.adapter->forward(b.images), 0, b.token_rows).reshape({b.B, b.L + 1, -1});
+    const Tensor direct = model.encoder->forward(v.narrow(1, 1, b.L), b.q.narrow(1, 1, b.L),
+                                                 b.a_prev.narrow(1, 1, b.L), b.dt.narrow(1, 1, b.L));
+    ASSERT_EQ(o.z_target.shape(), direct.shape());
+    const std::vector<float> got = o.z_target.to_floats(), want = direct.to_floats();
+    for (size_t k = 0; k < got.size(); ++k) ASSERT_NEAR(got[k], want[k], 1e-5 * (1 + std::abs(want[k]))) << k;
+    EXPECT_FALSE(o.z_target.requires_grad());
+  }
+  const std::vector<int64_t> hand = successor_windows(make_batch(set, batches.back(), 10));
+  EXPECT_EQ(hand, (std::vector<int64_t>{1, -1, -1, -1, -1}));
+  EXPECT_GT(reused, 0);
+  EXPECT_GT(encoded, 0);
+  // A batch without its windows (built by hand) encodes every target.
+  WindowBatch anonymous = make_batch(set, batches.back(), 10);
+  anonymous.windows.clear();
+  EXPECT_EQ(successor_windows(anonymous), std::vector<int64_t>(5, -1));
+}
+
 TEST(Stage1Loss, WeightsSwitchTermsAndMasksSilenceInvalidLabels) {
   const TrajectorySet& set = train_set();
   nn::WorldModel model(tiny_model(), 2);

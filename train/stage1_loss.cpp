@@ -1,5 +1,8 @@
 #include "train/stage1_loss.h"
 
+#include <array>
+#include <map>
+
 #include "core/autograd.h"
 #include "core/ops/elementwise.h"
 #include "core/ops/loss.h"
@@ -27,6 +30,52 @@ Tensor smooth_l1_elementwise(const Tensor& pred, const Tensor& target, double be
   return mul(mul(c, sub(a, mul(c, 0.5))), 1.0 / beta);
 }
 
+std::vector<int64_t> successor_windows(const WindowBatch& b) {
+  std::vector<int64_t> next(size_t(b.B), -1);
+  if (int64_t(b.windows.size()) != b.B) return next;  // a hand-made batch: nothing is known to repeat
+  std::map<std::array<int32_t, 4>, int64_t> online;   // (trajectory, t, shift x, y) -> sample
+  for (int64_t s = 0; s < b.B; ++s) {
+    const WindowRef& w = b.windows[size_t(s)];
+    online.try_emplace({w.traj, w.t, w.shift_x, w.shift_y}, s);
+  }
+  for (int64_t s = 0; s < b.B; ++s) {
+    const WindowRef& w = b.windows[size_t(s)];
+    const auto it = online.find({w.traj, w.t + 1, w.shift_x, w.shift_y});
+    if (it != online.end()) next[size_t(s)] = it->second;
+  }
+  return next;
+}
+
+namespace {
+
+// The stop-gradient next-latent target: the encoder on frames t−h+1 … t+1 with their joint states, previous
+// actions and Δt. That is exactly the online input of window t+1 of the same trajectory and shift (the
+// goal does not enter the encoder), so where the batch holds that window — runs of consecutive windows do,
+// for all but each run's last — its z_t, detached, is the target, and the encoder runs for the rest only.
+Tensor next_latent_target(const nn::WorldModel& model, const WindowBatch& b, const Tensor& v,
+                          const Tensor& z_t) {
+  const int64_t B = b.B, L = b.L;
+  NoGradGuard no_grad;
+  const std::vector<int64_t> next = successor_windows(b);
+  std::vector<int64_t> rest;
+  for (int64_t s = 0; s < B; ++s)
+    if (next[size_t(s)] < 0) rest.push_back(s);
+  const auto encode = [&](const Index& rows) {
+    const auto pick = [&](const Tensor& x) { return index_select(x.narrow(1, 1, L), 0, rows); };
+    return model.encoder->forward(pick(v.detach()), pick(b.q), pick(b.a_prev), pick(b.dt));
+  };
+  if (int64_t(rest.size()) == B)
+    return model.encoder->forward(v.narrow(1, 1, L).detach(), b.q.narrow(1, 1, L), b.a_prev.narrow(1, 1, L),
+                                  b.dt.narrow(1, 1, L));
+  // Rows 0 … B−1 of the pool are the batch's own z_t, rows B … the targets computed here.
+  std::vector<int64_t> source(static_cast<size_t>(B));
+  for (int64_t s = 0, r = 0; s < B; ++s) source[size_t(s)] = next[size_t(s)] >= 0 ? next[size_t(s)] : B + r++;
+  const Tensor pool = rest.empty() ? z_t.detach() : concat({z_t.detach(), encode(Index(rest))}, 0);
+  return index_select(pool, 0, Index(std::move(source)));
+}
+
+}  // namespace
+
 Stage1Outputs stage1_forward(const nn::WorldModel& model, const WindowBatch& b, const Stage1LossConfig& cfg,
                              const Tensor& fixed_target) {
   const int64_t B = b.B, L = b.L, D = model.cfg.latent;
@@ -42,9 +91,7 @@ Stage1Outputs stage1_forward(const nn::WorldModel& model, const WindowBatch& b, 
   if (fixed_target.defined()) {
     o.z_target = fixed_target;
   } else {
-    NoGradGuard no_grad;
-    o.z_target = model.encoder->forward(v.narrow(1, 1, L).detach(), b.q.narrow(1, 1, L),
-                                        b.a_prev.narrow(1, 1, L), b.dt.narrow(1, 1, L));
+    o.z_target = next_latent_target(model, b, v, o.z_t);
   }
   o.z_g = model.encoder->encode_goal(v_g);
   o.z_pred = model.dyn->forward(o.z_t, b.q_t, mul(b.a_t, b.dt_t), b.dt_t);

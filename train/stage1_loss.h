@@ -10,6 +10,7 @@
 // directly (masked by m_t·m_{t+1}), where the paper's terms only reach it as a difference of two estimates
 // each much less precise than the one-step change.
 #include <string>
+#include <vector>
 
 #include "core/config.h"
 #include "nn/world_model.h"
@@ -36,6 +37,10 @@ struct Stage1Outputs {
 
 // Elementwise smooth-L1 (PyTorch's formula, no reduction), built from differentiable ops.
 Tensor smooth_l1_elementwise(const Tensor& pred, const Tensor& target, double beta);
+
+// Per sample, the sample of the batch whose window is its successor (same trajectory and shift, t + 1), or
+// −1. Its z_t is the sample's next-latent target (stage1_forward reuses it instead of encoding again).
+std::vector<int64_t> successor_windows(const WindowBatch& batch);
 
 // `fixed_target`, when defined, replaces the computed next-latent target. The target is a stop-gradient,
 // so finite differences, which move it along with the weights, only agree with the analytic gradient
