@@ -4,6 +4,7 @@
 
 #include <algorithm>
 #include <array>
+#include <cstdint>
 #include <utility>
 
 #if defined(__AVX512F__)
@@ -15,6 +16,12 @@ namespace wm::nn::inference {
 namespace {
 
 constexpr int P = PackedLinear::kPanel;
+// How far ahead (in k steps of one panel, 128 bytes each) the tile asks for its weights. With 1–14 rows the
+// tile uses each weight only a few times, so the weights stream from DRAM at about the rate the FMAs
+// consume them and the hardware prefetcher alone leaves the loads waiting: 64 steps (8 KB) ahead took the
+// model part from 2.17 to 1.98 ms on 2 threads and from 2.95 to 2.29 ms on 1 (BENCHMARKS, runtime section).
+// Past a panel's end it fetches the next panel, which follows in memory; a prefetch never faults.
+constexpr int64_t kPrefetchSteps = 64;
 
 #if defined(__AVX512F__)
 // y (MR, nr) = x (MR, K) · panel (K, 32) + bias, the 14×32 register tile of core/gemm_avx512.cpp without
@@ -26,6 +33,11 @@ void tile(const float* x, int64_t ldx, const float* panel, const float* bias, in
   const __m512 b0 = _mm512_loadu_ps(bias), b1 = _mm512_loadu_ps(bias + 16);
   for (int i = 0; i < MR; ++i) acc[i][0] = b0, acc[i][1] = b1;
   for (int64_t k = 0; k < K; ++k) {
+    // Integer address arithmetic: the address may lie past the buffer, which a pointer may not.
+    const uintptr_t ahead =
+        reinterpret_cast<uintptr_t>(panel) + uintptr_t((k + kPrefetchSteps) * P) * sizeof(float);
+    _mm_prefetch(reinterpret_cast<const char*>(ahead), _MM_HINT_T0);
+    _mm_prefetch(reinterpret_cast<const char*>(ahead + 64), _MM_HINT_T0);
     const __m512 w0 = _mm512_loadu_ps(panel + k * P), w1 = _mm512_loadu_ps(panel + k * P + 16);
     for (int i = 0; i < MR; ++i) {
       const __m512 a = _mm512_set1_ps(x[i * ldx + k]);
