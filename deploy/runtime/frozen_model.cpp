@@ -247,7 +247,7 @@ InferenceWorkspace::InferenceWorkspace(const FrozenModel& model) {
   qkv.assign(size_t(L * 3 * D), 0.0f);
   attn.assign(size_t(L * D), 0.0f);
   ff.assign(size_t(L * W), 0.0f);
-  scores.assign(size_t(L), 0.0f);
+  scores.assign(size_t(L * std::max(model.enc_stack_.heads, model.pol_stack_.heads)), 0.0f);  // per head
   tokens.assign(size_t(L * std::max(m.token_in(), D)), 0.0f);
   mlp_in.assign(size_t(model.mlp_width_), 0.0f);
   mlp_a.assign(size_t(model.mlp_width_), 0.0f);
@@ -283,8 +283,8 @@ void FrozenModel::run_stack(const FrozenStack& stack, float* x, int64_t L, int64
                             InferenceWorkspace& ws) const {
   const int64_t D = latent();
   // One thread team for the whole stack: the five products of each layer share out their weight panels
-  // without a fork/join each (≈ 80 per cycle otherwise); the small row-wise steps run on one thread between
-  // the barriers.
+  // without a fork/join each (≈ 80 per cycle otherwise), and the attention its heads; the small row-wise
+  // steps run on one thread between the barriers.
 #pragma omp parallel if (omp_get_max_threads() > 1 && !omp_in_parallel())
   for (size_t i = 0; i < stack.blocks.size(); ++i) {
     const FrozenBlock& b = stack.blocks[i];
@@ -295,9 +295,11 @@ void FrozenModel::run_stack(const FrozenStack& stack, float* x, int64_t L, int64
 #pragma omp single
     inf::layer_norm(x, L, D, b.norm1.w, b.norm1.b, kNormEps, ws.h.data());
     b.qkv.forward_team(ws.h.data(), L, ws.qkv.data());
-#pragma omp single
-    inf::self_attention(ws.qkv.data(), L, D, stack.heads, stack.causal, r0, r0 + rows, ws.attn.data(),
-                        ws.scores.data());
+    // The heads are independent: shared out between the threads (each head its own scores scratch).
+#pragma omp for schedule(static)
+    for (int h = 0; h < stack.heads; ++h)
+      inf::self_attention(ws.qkv.data(), L, D, stack.heads, stack.causal, r0, r0 + rows, ws.attn.data(),
+                          ws.scores.data() + int64_t(h) * L, h, h + 1);
     b.out.forward_team(ws.attn.data(), rows, ws.h.data());
 #pragma omp single
     {

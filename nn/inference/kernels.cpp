@@ -33,13 +33,14 @@ void add_inplace(float* x, const float* y, int64_t n) {
 }
 
 void self_attention(const float* qkv, int64_t L, int64_t D, int heads, bool causal, int64_t q_begin,
-                    int64_t q_end, float* out, float* scores) {
+                    int64_t q_end, float* out, float* scores_base, int head_begin, int head_end) {
   // qkv (L,3D): q at column 0, k at D, v at 2D; out (q_end − q_begin, D)
-  assert(heads > 0 && D % heads == 0);
+  assert(heads > 0 && D % heads == 0 && 0 <= head_begin && head_begin <= head_end && head_end <= heads);
   const int64_t Dh = D / heads, row = 3 * D;
   const float scale = 1.0f / std::sqrt(float(Dh));
-  for (int h = 0; h < heads; ++h) {
+  for (int h = head_begin; h < head_end; ++h) {
     const int64_t off = int64_t(h) * Dh;
+    float* scores = scores_base + int64_t(h - head_begin) * L;
     for (int64_t i = q_begin; i < q_end; ++i) {
       const float* q = qkv + i * row + off;
       const int64_t keys = causal ? i + 1 : L;

@@ -21,9 +21,10 @@ void add_inplace(float* x, const float* y, int64_t n);
 // Multi-head self-attention on a fused projection: qkv (L, 3D) holds q | k | v with head h in columns
 // [h·Dh, (h+1)·Dh) of each; out (q_end − q_begin, D) with the heads merged, for the query tokens
 // [q_begin, q_end) only (a last layer whose other outputs nobody reads). causal: token i sees tokens j ≤ i.
-// scores: scratch of at least L floats.
+// Heads [head_begin, head_end) only (the threads of a team share the heads out); scores: scratch of at least
+// L floats per head of the range.
 void self_attention(const float* qkv, int64_t L, int64_t D, int heads, bool causal, int64_t q_begin,
-                    int64_t q_end, float* out, float* scores);
+                    int64_t q_end, float* out, float* scores, int head_begin, int head_end);
 
 // Depthwise 3×3 convolution, padding 1: x (C,S,S), w (C,1,3,3), b (C) -> y (C,S_out,S_out) with
 // S_out = (S − 1)/stride + 1.
