@@ -8,9 +8,11 @@
 #include <functional>
 
 #include "core/autograd.h"
+#include "core/ops/conv.h"
 #include "core/ops/elementwise.h"
 #include "core/safetensors.h"
 #include "deploy/runtime/frozen_model.h"
+#include "nn/inference/kernels.h"
 #include "train/export.h"
 
 namespace fs = std::filesystem;
@@ -300,4 +302,27 @@ TEST(RuntimeModel, PyTorchReadsTheFileAndComputesTheSameDeployStep) {
   expect_close(zg, r.get("z_g"), "z_g");
   expect_close(e, r.get("e"), "e");
   expect_close(act, r.get("action"), "action");
+}
+
+// The runtime's depthwise kernel walks each tap over the column range it reaches inside the image; on
+// every size, stride and channel count it must give the training op's convolution (padding 1, one group per
+// channel), including images smaller than the kernel.
+TEST(InferenceKernels, DepthwiseConvEqualsTheTrainingConvolutionOnEverySizeAndStride) {
+  Rng rng(11);
+  for (int64_t S : {1, 2, 3, 5, 8, 31, 32})
+    for (int stride : {1, 2})
+      for (int64_t C : {1, 3}) {
+        const Tensor x = Tensor::randn({1, C, S, S}, rng), w = Tensor::randn({C, 1, 3, 3}, rng),
+                     b = Tensor::randn({C}, rng);
+        NoGradGuard no_grad;
+        const std::vector<float> want = conv2d(x, w, b, stride, 1, int(C)).contiguous().to_floats();
+        const int64_t So = (S - 1) / stride + 1;
+        std::vector<float> got(size_t(C * So * So), NAN);
+        const std::vector<float> xs = x.to_floats(), ws = w.to_floats(), bs = b.to_floats();
+        nn::inference::depthwise_conv3x3(xs.data(), C, S, stride, ws.data(), bs.data(), got.data());
+        ASSERT_EQ(got.size(), want.size()) << "S " << S << " stride " << stride;
+        for (size_t i = 0; i < got.size(); ++i)
+          ASSERT_NEAR(got[i], want[i], 1e-5 * (1 + std::abs(want[i])))
+              << "S " << S << " stride " << stride << " C " << C << " [" << i << "]";
+      }
 }

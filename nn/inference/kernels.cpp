@@ -72,24 +72,51 @@ void depthwise_conv3x3(const float* x, int64_t C, int64_t S, int stride, const f
                        float* y) {
   // x (C,S,S), w (C,1,3,3), y (C,So,So)
   const int64_t So = (S - 1) / stride + 1;
+  // Outputs whose 3×3 window lies inside the image (rows and columns 1 … last) take all nine taps without a
+  // bounds test, which vectorizes along the row; the border outputs skip the taps in the padding. Either way
+  // each output adds bias, tap (0,0), (0,1) … (2,2) in that order, so the two paths agree bit for bit.
+  const int64_t last = S >= 2 ? std::min(So - 1, (S - 2) / stride) : -1;
   for (int64_t c = 0; c < C; ++c) {
     const float* xc = x + c * S * S;
     const float* wc = w + c * 9;
     float* yc = y + c * So * So;
-    for (int64_t oy = 0; oy < So; ++oy)
-      for (int64_t ox = 0; ox < So; ++ox) {
-        float acc = b ? b[c] : 0.0f;
-        for (int ky = 0; ky < 3; ++ky) {
-          const int64_t iy = oy * stride + ky - 1;
-          if (iy < 0 || iy >= S) continue;
-          for (int kx = 0; kx < 3; ++kx) {
-            const int64_t ix = ox * stride + kx - 1;
-            if (ix < 0 || ix >= S) continue;
-            acc += wc[ky * 3 + kx] * xc[iy * S + ix];
-          }
+    const float bias = b ? b[c] : 0.0f;
+    const auto border = [&](int64_t oy, int64_t ox) {
+      float acc = bias;
+      for (int ky = 0; ky < 3; ++ky) {
+        const int64_t iy = oy * stride + ky - 1;
+        if (iy < 0 || iy >= S) continue;
+        for (int kx = 0; kx < 3; ++kx) {
+          const int64_t ix = ox * stride + kx - 1;
+          if (ix < 0 || ix >= S) continue;
+          acc += wc[ky * 3 + kx] * xc[iy * S + ix];
         }
-        yc[oy * So + ox] = acc;
       }
+      yc[oy * So + ox] = acc;
+    };
+    const float w0 = wc[0], w1 = wc[1], w2 = wc[2], w3 = wc[3], w4 = wc[4], w5 = wc[5], w6 = wc[6],
+                w7 = wc[7], w8 = wc[8];
+    for (int64_t oy = 0; oy < So; ++oy) {
+      if (oy < 1 || oy > last) {
+        for (int64_t ox = 0; ox < So; ++ox) border(oy, ox);
+        continue;
+      }
+      // Rows oy·stride − 1 … + 1, each from column −1 so that output ox reads columns ox·stride + 0 … 2.
+      const float* r0 = xc + (oy * stride - 1) * S - 1;
+      const float *r1 = r0 + S, *r2 = r1 + S;
+      float* yr = yc + oy * So;
+      border(oy, 0);
+#pragma omp simd
+      for (int64_t ox = 1; ox <= last; ++ox) {
+        const int64_t i = ox * stride;
+        float acc = bias;
+        acc += w0 * r0[i], acc += w1 * r0[i + 1], acc += w2 * r0[i + 2];
+        acc += w3 * r1[i], acc += w4 * r1[i + 1], acc += w5 * r1[i + 2];
+        acc += w6 * r2[i], acc += w7 * r2[i + 1], acc += w8 * r2[i + 2];
+        yr[ox] = acc;
+      }
+      for (int64_t ox = last + 1; ox < So; ++ox) border(oy, ox);
+    }
   }
 }
 
