@@ -101,8 +101,8 @@ void depthwise_conv3x3(const float* x, int64_t C, int64_t S, int stride, const f
         for (int64_t ox = 0; ox < So; ++ox) border(oy, ox);
         continue;
       }
-      // Rows oy·stride − 1 … + 1, each from column −1 so that output ox reads columns ox·stride + 0 … 2.
-      const float* r0 = xc + (oy * stride - 1) * S - 1;
+      // Rows oy·stride − 1 … + 1; output ox reads their columns ox·stride − 1 … + 1.
+      const float* r0 = xc + (oy * stride - 1) * S;
       const float *r1 = r0 + S, *r2 = r1 + S;
       float* yr = yc + oy * So;
       border(oy, 0);
@@ -110,9 +110,9 @@ void depthwise_conv3x3(const float* x, int64_t C, int64_t S, int stride, const f
       for (int64_t ox = 1; ox <= last; ++ox) {
         const int64_t i = ox * stride;
         float acc = bias;
-        acc += w0 * r0[i], acc += w1 * r0[i + 1], acc += w2 * r0[i + 2];
-        acc += w3 * r1[i], acc += w4 * r1[i + 1], acc += w5 * r1[i + 2];
-        acc += w6 * r2[i], acc += w7 * r2[i + 1], acc += w8 * r2[i + 2];
+        acc += w0 * r0[i - 1], acc += w1 * r0[i], acc += w2 * r0[i + 1];
+        acc += w3 * r1[i - 1], acc += w4 * r1[i], acc += w5 * r1[i + 1];
+        acc += w6 * r2[i - 1], acc += w7 * r2[i], acc += w8 * r2[i + 1];
         yr[ox] = acc;
       }
       for (int64_t ox = last + 1; ox < So; ++ox) border(oy, ox);
