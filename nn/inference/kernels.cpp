@@ -1,5 +1,7 @@
 #include "nn/inference/kernels.h"
 
+#include <omp.h>
+
 #include <algorithm>
 #include <cassert>
 #include <cmath>
@@ -76,6 +78,8 @@ void depthwise_conv3x3(const float* x, int64_t C, int64_t S, int stride, const f
   // bounds test, which vectorizes along the row; the border outputs skip the taps in the padding. Either way
   // each output adds bias, tap (0,0), (0,1) … (2,2) in that order, so the two paths agree bit for bit.
   const int64_t last = S >= 2 ? std::min(So - 1, (S - 2) / stride) : -1;
+  // Channels are independent; a single frame's layer is large enough to share out (≥ 64k taps).
+#pragma omp parallel for schedule(static) if (C * So * So * 9 >= (int64_t(1) << 16) && !omp_in_parallel())
   for (int64_t c = 0; c < C; ++c) {
     const float* xc = x + c * S * S;
     const float* wc = w + c * 9;
@@ -133,6 +137,8 @@ void group_norm_gelu(const float* x, int64_t C, int64_t P, int groups, const flo
   // x, y (C,P); group g holds channels [g·C/groups, (g+1)·C/groups)
   assert(groups > 0 && C % groups == 0);
   const int64_t Cg = C / groups, M = Cg * P;
+  // Groups are independent (their statistics too).
+#pragma omp parallel for schedule(static) if (C * P >= (int64_t(1) << 14) && !omp_in_parallel())
   for (int g = 0; g < groups; ++g) {
     const float* xg = x + int64_t(g) * M;
     float* yg = y + int64_t(g) * M;
