@@ -16,10 +16,14 @@ void layer_norm(const float* x, int64_t M, int64_t C, const float* w, const floa
   for (int64_t r = 0; r < M; ++r) {
     const float* xr = x + r * C;
     float* yr = y + r * C;
+    // Statistics in double, summed in SIMD lanes: a sequential double sum is one add per 4 cycles, which on
+    // the runtime's 11–14-row stacks made these two loops a visible share of the model part.
     double s = 0;
+#pragma omp simd reduction(+ : s)
     for (int64_t c = 0; c < C; ++c) s += xr[c];
     const double mean = s / double(C);
     double v = 0;
+#pragma omp simd reduction(+ : v)
     for (int64_t c = 0; c < C; ++c) v += (xr[c] - mean) * (xr[c] - mean);
     const float mu = float(mean), inv = float(1.0 / std::sqrt(v / double(C) + double(eps)));
 #pragma omp simd
@@ -142,11 +146,13 @@ void group_norm_gelu(const float* x, int64_t C, int64_t P, int groups, const flo
   for (int g = 0; g < groups; ++g) {
     const float* xg = x + int64_t(g) * M;
     float* yg = y + int64_t(g) * M;
-    // Statistics in double, as the training op.
+    // Statistics in double, as the training op (summed in SIMD lanes, as layer_norm).
     double s = 0;
+#pragma omp simd reduction(+ : s)
     for (int64_t i = 0; i < M; ++i) s += double(xg[i]);
     const double mu_d = s / double(M);
     double v = 0;
+#pragma omp simd reduction(+ : v)
     for (int64_t i = 0; i < M; ++i) {
       const double d = double(xg[i]) - mu_d;
       v += d * d;
