@@ -284,34 +284,42 @@ void FrozenModel::run_stack(const FrozenStack& stack, float* x, int64_t L, int64
   const int64_t D = latent();
   // One thread team for the whole stack: the five products of each layer share out their weight panels
   // without a fork/join each (≈ 80 per cycle otherwise), and the attention its heads; the small row-wise
-  // steps run on one thread between the barriers.
+  // steps run on one thread between the barriers. Seven barriers a layer: GELU is applied by each thread to
+  // the ff1 panels it computed, and a layer's last residual add shares its single with the next layer's
+  // first norm.
 #pragma omp parallel if (omp_get_max_threads() > 1 && !omp_in_parallel())
-  for (size_t i = 0; i < stack.blocks.size(); ++i) {
-    const FrozenBlock& b = stack.blocks[i];
-    const bool last = i + 1 == stack.blocks.size();
-    // The last layer computes only row `keep`: every other row's output is discarded.
-    const int64_t r0 = last ? keep : 0, rows = last ? 1 : L;
-    float* xr = x + r0 * D;
+  {
 #pragma omp single
-    inf::layer_norm(x, L, D, b.norm1.w, b.norm1.b, kNormEps, ws.h.data());
-    b.qkv.forward_team(ws.h.data(), L, ws.qkv.data());
-    // The heads are independent: shared out between the threads (each head its own scores scratch).
+    inf::layer_norm(x, L, D, stack.blocks[0].norm1.w, stack.blocks[0].norm1.b, kNormEps, ws.h.data());
+    for (size_t i = 0; i < stack.blocks.size(); ++i) {
+      const FrozenBlock& b = stack.blocks[i];
+      const bool last = i + 1 == stack.blocks.size();
+      // The last layer computes only row `keep`: every other row's output is discarded.
+      const int64_t r0 = last ? keep : 0, rows = last ? 1 : L;
+      float* xr = x + r0 * D;
+      b.qkv.forward_team(ws.h.data(), L, ws.qkv.data());
+      // The heads are independent: shared out between the threads (each head its own scores scratch).
 #pragma omp for schedule(static)
-    for (int h = 0; h < stack.heads; ++h)
-      inf::self_attention(ws.qkv.data(), L, D, stack.heads, stack.causal, r0, r0 + rows, ws.attn.data(),
-                          ws.scores.data() + int64_t(h) * L, h, h + 1);
-    b.out.forward_team(ws.attn.data(), rows, ws.h.data());
+      for (int h = 0; h < stack.heads; ++h)
+        inf::self_attention(ws.qkv.data(), L, D, stack.heads, stack.causal, r0, r0 + rows, ws.attn.data(),
+                            ws.scores.data() + int64_t(h) * L, h, h + 1);
+      b.out.forward_team(ws.attn.data(), rows, ws.h.data());
 #pragma omp single
-    {
-      inf::add_inplace(xr, ws.h.data(), rows * D);
-      inf::layer_norm(xr, rows, D, b.norm2.w, b.norm2.b, kNormEps, ws.h.data());
+      {
+        inf::add_inplace(xr, ws.h.data(), rows * D);
+        inf::layer_norm(xr, rows, D, b.norm2.w, b.norm2.b, kNormEps, ws.h.data());
+      }
+      b.ff1.forward_team(ws.h.data(), rows, ws.ff.data(), /*gelu=*/true);
+      b.ff2.forward_team(ws.ff.data(), rows, ws.h.data());
+#pragma omp single
+      {
+        inf::add_inplace(xr, ws.h.data(), rows * D);
+        if (!last) {
+          const FrozenBlock& next = stack.blocks[i + 1];
+          inf::layer_norm(x, L, D, next.norm1.w, next.norm1.b, kNormEps, ws.h.data());
+        }
+      }
     }
-    b.ff1.forward_team(ws.h.data(), rows, ws.ff.data());
-#pragma omp single
-    inf::gelu_inplace(ws.ff.data(), rows * b.ff1.out());
-    b.ff2.forward_team(ws.ff.data(), rows, ws.h.data());
-#pragma omp single
-    inf::add_inplace(xr, ws.h.data(), rows * D);
   }
 }
 

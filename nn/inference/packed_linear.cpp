@@ -7,6 +7,8 @@
 #include <cstdint>
 #include <utility>
 
+#include "core/simd_math.h"
+
 #if defined(__AVX512F__)
 #include <immintrin.h>
 #endif
@@ -106,12 +108,14 @@ void PackedLinear::forward(const float* x, int64_t M, int64_t ldx, float* y, int
   }
 }
 
-void PackedLinear::forward_team(const float* x, int64_t M, float* y) const {
+void PackedLinear::forward_team(const float* x, int64_t M, float* y, bool gelu) const {
   const int64_t panels = (N_ + P - 1) / P;
 #pragma omp for schedule(static)
   for (int64_t p = 0; p < panels; ++p) {
     const int nr = int(std::min<int64_t>(P, N_ - p * P));
     panel_rows(x, M, K_, panels_.data() + p * K_ * P, bias_.data() + p * P, K_, y + p * P, N_, nr);
+    if (gelu)  // still in cache, and no second pass (and barrier) over the whole output
+      for (int64_t r = 0; r < M; ++r) simd::gelu(y + r * N_ + p * P, y + r * N_ + p * P, nr);
   }
 }
 

@@ -21,8 +21,8 @@ class PackedLinear {
   void forward(const float* x, int64_t M, float* y) const { forward(x, M, K_, y, N_); }
   // The same product shared by the calling thread team: every thread of the enclosing parallel region must
   // call it (an orphaned `omp for` over the panels, with its barrier at the end). Outside a parallel region
-  // it runs on the calling thread.
-  void forward_team(const float* x, int64_t M, float* y) const;
+  // it runs on the calling thread. gelu: y = gelu(x · Wᵀ + b), each thread on the panels it computed.
+  void forward_team(const float* x, int64_t M, float* y, bool gelu = false) const;
   int64_t in() const { return K_; }
   int64_t out() const { return N_; }
   bool empty() const { return N_ == 0; }
