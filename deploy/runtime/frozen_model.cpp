@@ -281,13 +281,13 @@ void FrozenModel::adapt(const float* input, float* v, InferenceWorkspace& ws) co
 
 void FrozenModel::run_stack(const FrozenStack& stack, float* x, int64_t L, int64_t keep,
                             InferenceWorkspace& ws) const {
-  const int64_t D = latent();
   if (stack.blocks.empty()) return;  // no layers: the identity (the first norm below reads block 0)
-    // One thread team for the whole stack: the five products of each layer share out their weight panels
-    // without a fork/join each (≈ 80 per cycle otherwise), and the attention its heads; the small row-wise
-    // steps run on one thread between the barriers. Seven barriers a layer: GELU is applied by each thread to
-    // the ff1 panels it computed, and a layer's last residual add shares its single with the next layer's
-    // first norm.
+  const int64_t D = latent();
+  // One thread team for the whole stack: the five products of each layer share out their weight panels
+  // without a fork/join each (≈ 80 per cycle otherwise), and the attention its heads; the small row-wise
+  // steps run on one thread between the barriers. Seven barriers a layer: GELU is applied by each thread to
+  // the ff1 panels it computed, and a layer's last residual add shares its single with the next layer's
+  // first norm.
 #pragma omp parallel if (omp_get_max_threads() > 1 && !omp_in_parallel())
   {
 #pragma omp single
