@@ -20,8 +20,8 @@ namespace {
 constexpr int P = PackedLinear::kPanel;
 // How far ahead (in k steps of one panel, 128 bytes each) the tile asks for its weights. With 1–14 rows the
 // tile uses each weight only a few times, so the weights stream from DRAM at about the rate the FMAs
-// consume them and the hardware prefetcher alone leaves the loads waiting: 64 steps (8 KB) ahead took the
-// model part from 2.17 to 1.98 ms on 2 threads and from 2.95 to 2.29 ms on 1 (BENCHMARKS, runtime section).
+// consume them and the hardware prefetcher alone leaves the loads waiting. 64 steps (8 KB) ahead was the
+// best of the distances tried (BENCHMARKS, runtime section, has the A/B runs).
 // Past a panel's end it fetches the next panel, which follows in memory; a prefetch never faults.
 constexpr int64_t kPrefetchSteps = 64;
 

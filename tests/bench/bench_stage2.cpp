@@ -94,7 +94,9 @@ int main(int argc, char** argv) {
     b.dt_t = Tensor::full({B, 1}, 0.05);
     b.e_t = Tensor::randn({B, 4}, rng), b.e_tp1 = Tensor::randn({B, 4}, rng);
     b.m_t = Tensor::ones({B, 1}), b.m_tp1 = Tensor::ones({B, 1});
-    const train::Stage2Latents latents = train::stage2_latents(wm, b);
+    // Computed once, outside the timing, and only when the cached step is timed.
+    const train::Stage2Latents latents =
+        latents_mode == "full" ? train::Stage2Latents{} : train::stage2_latents(wm, b);
     for (const bool on_cache : {false, true}) {
       if (on_cache ? latents_mode == "full" : latents_mode == "cached") continue;
       auto step = [&] {
