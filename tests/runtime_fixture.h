@@ -12,6 +12,33 @@
 
 namespace wm::testing {
 
+// Writes a runtime model file of these weights with a random channel map for the oriented-gradient
+// backbone (`orientation_weight` 0: the backbone's default), σ = (0.2, 0.2, 0.1, 0.3) and the default
+// tracker: what the runtime's perception needs besides the weights.
+inline void write_random_perception_model(const std::string& path, const nn::WorldModel& wm,
+                                          const nn::Policy& policy, double orientation_weight, Rng& rng) {
+  deploy::BackboneConfig bc;
+  if (orientation_weight > 0) bc.orientation_weight = orientation_weight;
+  const auto backbone = deploy::make_backbone(bc);
+  deploy::ChannelMap map;
+  map.dim = backbone->dim();
+  for (int i = 0; i < map.dim; ++i) map.mean.push_back(float(0.01 * rng.normal()));
+  for (int i = 0; i < deploy::kAdapterChannels * map.dim; ++i)
+    map.components.push_back(float(0.1 * rng.normal()));
+  map.variance.assign(size_t(deploy::kAdapterChannels), 1.0);
+  deploy::ModelInfo info;
+  info.world_model = wm.cfg;
+  info.policy = policy.cfg;
+  info.sigma = {0.2, 0.2, 0.1, 0.3};
+  info.backbone = backbone->identity();
+  nlohmann::json backbone_json = {{"type", "oriented_gradients"}};
+  if (orientation_weight > 0) backbone_json["orientation_weight"] = orientation_weight;
+  info.perception = {{"backbone", backbone_json},
+                     {"tracker", nlohmann::json::object()},
+                     {"segmenter", {{"type", "simulator_mask"}}}};
+  train::write_model_file(path, wm, policy, map, info);
+}
+
 struct RuntimeModelFixture {
   nn::WorldModelConfig wm_cfg;
   nn::PolicyConfig pol_cfg;
@@ -38,22 +65,7 @@ struct RuntimeModelFixture {
       policy->proprio->set(qm, qs, ar, 0.2, 0.01);
     }
     wm->eval(), policy->eval();
-    const auto backbone = deploy::make_backbone(deploy::BackboneConfig{});
-    deploy::ChannelMap map;
-    map.dim = backbone->dim();
-    for (int i = 0; i < map.dim; ++i) map.mean.push_back(float(0.01 * rng.normal()));
-    for (int i = 0; i < deploy::kAdapterChannels * map.dim; ++i)
-      map.components.push_back(float(0.1 * rng.normal()));
-    map.variance.assign(size_t(deploy::kAdapterChannels), 1.0);
-    deploy::ModelInfo info;
-    info.world_model = wm_cfg;
-    info.policy = pol_cfg;
-    info.sigma = {0.2, 0.2, 0.1, 0.3};
-    info.backbone = backbone->identity();
-    info.perception = {{"backbone", {{"type", "oriented_gradients"}}},
-                       {"tracker", nlohmann::json::object()},
-                       {"segmenter", {{"type", "simulator_mask"}}}};
-    train::write_model_file(path, *wm, *policy, map, info);
+    write_random_perception_model(path, *wm, *policy, 0.0, rng);
   }
 };
 

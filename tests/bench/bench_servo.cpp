@@ -7,11 +7,10 @@
 #include <filesystem>
 
 #include "bench_common.h"
-#include "deploy/perception/perception_config.h"
+#include "bench_servo_rig.h"
 #include "deploy/runtime/servo_controller.h"
 #include "deploy/runtime/servo_perception.h"
 #include "deploy/runtime/sim_goal.h"
-#include "train/export.h"
 
 using namespace wm;
 using namespace wm::deploy;
@@ -53,30 +52,7 @@ int main(int argc, char** argv) {
 
   // A paper-size model with random weights and an oriented-gradient channel map.
   const std::string path = (std::filesystem::temp_directory_path() / "bench_servo_model.wmvs").string();
-  {
-    nn::WorldModelConfig wm_cfg;
-    nn::PolicyConfig pol_cfg;
-    nn::WorldModel wm(wm_cfg, uint64_t(1));
-    nn::Policy policy(pol_cfg, uint64_t(2));
-    BackboneConfig bc;
-    bc.orientation_weight = 0.3;  // as configs/label/default.json
-    const auto backbone = make_backbone(bc);
-    Rng rng(3);
-    ChannelMap map;
-    map.dim = backbone->dim();
-    for (int i = 0; i < map.dim; ++i) map.mean.push_back(float(0.01 * rng.normal()));
-    for (int i = 0; i < kAdapterChannels * map.dim; ++i) map.components.push_back(float(0.1 * rng.normal()));
-    map.variance.assign(size_t(kAdapterChannels), 1.0);
-    ModelInfo info;
-    info.world_model = wm_cfg;
-    info.policy = pol_cfg;
-    info.sigma = {0.2, 0.2, 0.1, 0.3};
-    info.backbone = backbone->identity();
-    info.perception = {{"backbone", {{"type", "oriented_gradients"}, {"orientation_weight", 0.3}}},
-                       {"tracker", nlohmann::json::object()},
-                       {"segmenter", {{"type", "simulator_mask"}}}};
-    train::write_model_file(path, wm, policy, map, info);
-  }
+  bench::write_random_model_file(path);
   const FrozenModel model(path);
 
   // Model part.
@@ -126,21 +102,9 @@ int main(int argc, char** argv) {
   const double read_1 = read_ms(1), read_n = read_ms(threads);
 
   // Perception part on frames of the simulated rig.
-  SimRigConfig rig_cfg;
-  rig_cfg.scene.cam_position = {1.0, 0.0, 0.5};  // configs/collect/default.json and configs/deploy/sim.json
-  const JointVector q_goal{-0.0832, 0.564, 0.1587, 1.0457, 0.9372, -0.0634, 0.5498};
-  const JointVector q_start{0.12, 0.66, 0.0, 0.9, 1.1, 0.1, 0.8};
-  SimRig rig(rig_cfg, q_goal);
-  const GoalImage g = render_sim_goal(rig, q_goal, model.info(), 1);
-  std::vector<cv::Mat> rendered;
-  for (int k = 0; k < frames; ++k) {
-    JointVector qk;
-    const double s = double(k) / std::max(1, frames - 1);
-    for (int j = 0; j < kJoints; ++j)
-      qk[size_t(j)] = q_start[size_t(j)] + s * (q_goal[size_t(j)] - q_start[size_t(j)]);
-    rig.sim_robot().reset(qk);
-    rendered.push_back(rig.render_now(uint64_t(100 + k)).rgb.clone());
-  }
+  SimRig rig(bench::bench_rig_config(), bench::kBenchGoalQ);
+  const GoalImage g = render_sim_goal(rig, bench::kBenchGoalQ, model.info(), 1);
+  const std::vector<cv::Mat> rendered = bench::render_approach(rig, frames);
   TrackerPerception perception(model, g.rgb, g.mask);
   std::vector<double> per_frame;
   int reliable = 0;
