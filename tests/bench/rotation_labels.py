@@ -72,7 +72,7 @@ def main():
             goal = raw[key + "/ground_truth/goal_tag_corners"][:].reshape(4, 2)
             ok = valid & np.all(np.isfinite(corners.reshape(len(corners), -1)), 1)
             g2, g4 = mask_angles(feat[key + "/goal_input"][32], cell_w, cell_h)
-            inputs = feat[key + "/inputs"]
+            masks = feat[key + "/inputs"][:, 32]  # one read per trajectory
             flipped = False
             for t in np.nonzero(ok)[0]:
                 rot, scale = similarity(goal, corners[t])
@@ -80,7 +80,7 @@ def main():
                 truth_scale.append(scale)
                 label_rot.append(e[t, 3])
                 label_scale.append(e[t, 2])
-                c2, c4 = mask_angles(inputs[t, 32], cell_w, cell_h)
+                c2, c4 = mask_angles(masks[t], cell_w, cell_h)
                 mask2.append(wrap(2 * (c2 - g2)) / 2)
                 mask4.append(wrap(4 * (c4 - g4)) / 4)
                 flipped |= abs(wrap(e[t, 3] - rot)) > np.pi / 4

@@ -20,6 +20,7 @@ import torch
 
 
 def load(features, split, channels, limit):
+    sigma = features["sigma"][:]
     X, G, gi, y = [], [], [], []
     for j, i in enumerate(features["split/" + split][:][:limit]):
         t = features["trajectories/%06d" % i]
@@ -27,7 +28,7 @@ def load(features, split, channels, limit):
         X.append(t["inputs"][:, channels][valid])
         G.append(t["goal_input"][channels])
         gi.append(np.full(valid.sum(), j))
-        y.append((t["e"][:] / features["sigma"][:])[valid])
+        y.append((t["e"][:] / sigma)[valid])
     return (torch.tensor(np.concatenate(X)), torch.tensor(np.stack(G)), torch.tensor(np.concatenate(gi)),
             torch.tensor(np.concatenate(y)).float())
 
@@ -80,7 +81,8 @@ def main():
     small = yv.abs() < np.radians(20) / sigma[3] if args.component == 3 else torch.ones_like(yv, dtype=torch.bool)
     print(f"{len(yt)} training and {len(yv)} test frames; component {args.component}; channels {args.channels}; "
           f"{'siamese' if args.siamese else 'joint'} network", flush=True)
-    print("| epoch | test MAE | median error | MAE, |label| < 20° | s |\n|---:|---:|---:|---:|---:|")
+    subset = "MAE, |label| < 20°" if args.component == 3 else "MAE (all)"
+    print(f"| epoch | test MAE | median error | {subset} | s |\n|---:|---:|---:|---:|---:|")
     print(f"| median predictor | {(yv - median).abs().mean():.3f} | {(yv - median).abs().median():.3f} | "
           f"{(yv - median)[small].abs().mean():.3f} | |")
     t0 = time.time()
