@@ -7,6 +7,7 @@
 #include <filesystem>
 #include <fstream>
 #include <map>
+#include <numbers>
 #include <stdexcept>
 
 #include <nlohmann/json.hpp>
@@ -47,6 +48,25 @@ struct Worker {
 
 }  // namespace
 
+void unwrap_quarter_turns(std::vector<std::array<double, 4>>& e, const std::vector<uint8_t>& valid) {
+  if (e.size() != valid.size())
+    throw std::invalid_argument("unwrap_quarter_turns: " + std::to_string(e.size()) + " labels but " +
+                                std::to_string(valid.size()) + " validity flags");
+  constexpr double kQuarter = std::numbers::pi / 2;
+  double offset = 0;   // added to frame t's Δθ: the quarter turns taken out at every jump after t
+  int64_t later = -1;  // the next valid frame after t, already corrected
+  for (int64_t t = int64_t(e.size()) - 1; t >= 0; --t) {
+    if (!valid[size_t(t)]) continue;
+    double& theta = e[size_t(t)][3];
+    if (later >= 0) {
+      const double jump = (theta + offset) - e[size_t(later)][3];
+      offset -= kQuarter * std::round(jump / kQuarter);
+    }
+    theta = std::remainder(theta + offset, 2 * std::numbers::pi);
+    later = t;
+  }
+}
+
 LabelConfig load_label_config(const std::string& path) {
   ConfigReader r = ConfigReader::from_file(path);
   LabelConfig c;
@@ -86,6 +106,7 @@ LabelConfig load_label_config(const std::string& path) {
     k.finish();
   }
   c.threads = int(r.integer_in("threads", 0, 256, 0));
+  c.unwrap_quarter_turns = r.boolean("unwrap_quarter_turns", c.unwrap_quarter_turns);
   r.finish();
   std::ifstream in(path);
   c.json.assign(std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>());
@@ -219,6 +240,7 @@ FeatureTrajectory label_trajectory(const LabelConfig& cfg, const RawDatasetReade
     for (int k = 0; k < 9; ++k) h[size_t(k)] = res.goal_to_current.val[k];
     out.warp.push_back(h);
   }
+  if (cfg.unwrap_quarter_turns) unwrap_quarter_turns(out.e, out.valid);
   out.inputs = to_half(inputs);
   out.t = r.t;
   out.dt = r.dt;

@@ -32,8 +32,18 @@ struct LabelConfig {
   bool has_intrinsics = false;  // "camera": {fx, fy, cx, cy}; else the raw file's collection config
   deploy::Intrinsics intrinsics;
   int threads = 0;  // trajectories labeled in parallel (0 = OpenMP's thread count)
+  // Takes the tracker's quarter-turn locks out of the Δθ labels (unwrap_quarter_turns below).
+  bool unwrap_quarter_turns = true;
   std::string json;
 };
+
+// A four-fold symmetric target (a square board) lets the tracker lock on a quarter or half turn off, most
+// often at the first association, until a later association corrects it; the Δθ labels then jump by about
+// 90° there. The true rotation changes far less than 45° between two logged frames (5 Hz), so every jump
+// larger than that between consecutive valid frames is removed in whole quarter turns, walking back from
+// the last valid frame, whose association (the one nearest the goal) is trusted; results stay wrapped to
+// (−π, π]. Invalid frames are left as they are. e (T,4): [Δx, Δy, Δlog s, Δθ].
+void unwrap_quarter_turns(std::vector<std::array<double, 4>>& e, const std::vector<uint8_t>& valid);
 
 // Reads configs/label/<name>.json strictly.
 LabelConfig load_label_config(const std::string& path);

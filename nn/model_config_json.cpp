@@ -21,7 +21,8 @@ nlohmann::json world_model_config_json(const WorldModelConfig& c) {
           {"action_dim", c.action_dim},
           {"in_channels", c.in_channels},
           {"image_size", c.image_size},
-          {"normalize_proprio", c.normalize_proprio}};
+          {"normalize_proprio", c.normalize_proprio},
+          {"mask_moments", c.mask_moments}};
 }
 
 WorldModelConfig world_model_config_from_json(const nlohmann::json& j, const std::string& where) {
@@ -35,6 +36,7 @@ WorldModelConfig world_model_config_from_json(const nlohmann::json& j, const std
     c.error_dim = j.at("error_dim"), c.q_dim = j.at("q_dim"), c.action_dim = j.at("action_dim");
     c.in_channels = j.at("in_channels"), c.image_size = j.at("image_size");
     c.normalize_proprio = j.at("normalize_proprio");
+    c.mask_moments = j.value("mask_moments", false);  // absent in files written before the option
   } catch (const nlohmann::json::exception& e) {
     throw std::runtime_error(where + ": malformed world model config: " + e.what());
   }

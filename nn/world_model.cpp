@@ -7,6 +7,7 @@
 #include "core/ops/elementwise.h"
 #include "core/ops/matmul.h"
 #include "core/ops/pool.h"
+#include "core/ops/reduce.h"
 #include "core/ops/shape_ops.h"
 
 namespace wm::nn {
@@ -79,6 +80,40 @@ void ProprioNorm::set(const std::vector<double>& qm, const std::vector<double>& 
 
 // ---------------------------------------------------------------------------------------------- adapter
 
+MaskMoments::MaskMoments(int64_t in_channels, int64_t image_size)
+    : channels_(in_channels), size_(image_size) {
+  std::vector<double> u(size_t(image_size * image_size)), v(u.size());
+  for (int64_t i = 0; i < image_size; ++i)
+    for (int64_t j = 0; j < image_size; ++j) {
+      u[size_t(i * image_size + j)] = (double(j) + 0.5) / double(image_size) - 0.5;
+      v[size_t(i * image_size + j)] = (double(i) + 0.5) / double(image_size) - 0.5;
+    }
+  u_ = Tensor::from_vector(u, {1, image_size * image_size});
+  v_ = Tensor::from_vector(v, {1, image_size * image_size});
+}
+
+Tensor MaskMoments::forward(const Tensor& x) const {
+  // x (N,C,S,S) -> m (N,S²)
+  const Tensor m = x.narrow(1, channels_ - 1, 1).contiguous().flatten(1);
+  const Tensor u = x.dtype() == u_.dtype() ? u_ : u_.to(x.dtype());
+  const Tensor v = x.dtype() == v_.dtype() ? v_ : v_.to(x.dtype());
+  // A tiny floor keeps an empty mask's averages at 0/floor = 0.
+  const Tensor mass = add(sum(m, {1}, true), 1e-6);  // (N,1)
+  auto average = [&](const Tensor& f) { return div(sum(mul(m, f), {1}, true), mass); };
+  const Tensor mean_u = average(u), mean_v = average(v);
+  const Tensor du = sub(u, mean_u), dv = sub(v, mean_v);  // (N,S²)
+  const Tensor du2 = square(du), dv2 = square(dv);
+  const Tensor r2 = add(du2, dv2);
+  const Tensor re2 = sub(du2, dv2), im2 = mul(mul(du, dv), 2.0);                    // (du + i dv)²
+  const Tensor re4 = sub(square(re2), square(im2)), im4 = mul(mul(re2, im2), 2.0);  // (du + i dv)⁴
+  const Tensor norm2 = add(average(r2), 1e-9), norm4 = add(average(square(r2)), 1e-12);
+  const double cells = double(size_ * size_);
+  const Tensor log_area = mul(log(mul(add(mass, 0.5), 1.0 / cells)), 0.5);
+  return concat({mul(mean_u, 4.0), mul(mean_v, 4.0), log_area, div(average(re2), norm2),
+                 div(average(im2), norm2), div(average(re4), norm4), div(average(im4), norm4)},
+                1);  // (N,7)
+}
+
 VisualAdapter::VisualAdapter(const WorldModelConfig& cfg_, Rng& rng) : cfg(cfg_) {
   if (cfg.adapter_widths.empty()) throw std::invalid_argument("VisualAdapter: adapter_widths is empty");
   if (cfg.pool <= 0 || cfg.image_size <= 0 || cfg.in_channels <= 0)
@@ -102,6 +137,10 @@ VisualAdapter::VisualAdapter(const WorldModelConfig& cfg_, Rng& rng) : cfg(cfg_)
   }
   proj = register_module("proj", std::make_shared<Linear>(c * s * s, cfg.latent, rng));
   norm = register_module("norm", std::make_shared<LayerNorm>(cfg.latent));
+  if (cfg.mask_moments) {
+    moments = register_module("moments", std::make_shared<Linear>(MaskMoments::kFeatures, cfg.latent, rng));
+    mask_moments = std::make_unique<MaskMoments>(cfg.in_channels, cfg.image_size);
+  }
 }
 
 Tensor VisualAdapter::forward(const Tensor& x) const {
@@ -116,7 +155,10 @@ Tensor VisualAdapter::forward(const Tensor& x) const {
   Tensor h = x;
   for (size_t i = 0; i < dw.size(); ++i) h = gn[i]->forward_gelu(pw[i]->forward(dw[i]->forward(h)));
   Tensor residual = proj->forward(h.flatten(1));  // (N,D)
-  return norm->forward(add(anchor, residual));
+  Tensor v = norm->forward(add(anchor, residual));
+  // After the norm, so that the shape summary reaches the encoder as a plain linear signal.
+  if (moments) v = add(v, moments->forward(mask_moments->forward(x)));
+  return v;
 }
 
 // ---------------------------------------------------------------------------------------------- encoder

@@ -38,6 +38,10 @@ struct WorldModelConfig {
   // latent (ProprioNorm); their statistics come from the training split (train/proprio_stats.h). Off in
   // the paper's model and the reference: there a·Δt (≈ 0.01 rad) enters f next to a unit-scale z.
   bool normalize_proprio = false;
+  // Adds a trainable projection of the mask channel's shape moments (MaskMoments) to the adapter output.
+  // Off in the paper's model: there the target's position, scale and orientation must be read off the
+  // maps by the convolutions, which do not resolve them finely (BENCHMARKS, Stage 1).
+  bool mask_moments = false;
 
   // Small sizes for gradient checks; the code path is the paper's.
   static WorldModelConfig tiny();
@@ -60,7 +64,22 @@ class ProprioNorm : public Module {
   Tensor q_mean, q_scale, action_scale, dt_mean, dt_scale;
 };
 
-// (N,C,S,S) -> (N,D) = LayerNorm(anchor + residual).
+// The target mask's shape summary, a fixed function of the last input channel (the tracked mask):
+// (N,C,S,S) -> (N,7) = [4·c_u, 4·c_v, ½·log((area + ½)/S²), c₂, s₂, c₄, s₄], with c the mask's centroid in
+// grid units centred on the map (u, v ∈ [−½, ½]) and (c_k, s_k) the k-th angular harmonic of the mass
+// about it, E[r^k cos kψ], E[r^k sin kψ] over E[r^k]: the 2nd sees elongation, the 4th a square's
+// corners, so their angles move with the target's in-plane rotation. An empty mask gives finite values.
+class MaskMoments {
+ public:
+  static constexpr int64_t kFeatures = 7;
+  MaskMoments(int64_t in_channels, int64_t image_size);
+  Tensor forward(const Tensor& x) const;  // differentiable in x
+ private:
+  int64_t channels_, size_;
+  Tensor u_, v_;  // (1,S²) cell centres
+};
+
+// (N,C,S,S) -> (N,D) = LayerNorm(anchor + residual) [+ moments(MaskMoments(x)) with mask_moments].
 class VisualAdapter : public Module {
  public:
   VisualAdapter(const WorldModelConfig& cfg, Rng& rng);
@@ -72,6 +91,8 @@ class VisualAdapter : public Module {
   std::vector<std::shared_ptr<GroupNorm>> gn;
   std::shared_ptr<Linear> proj;  // flattened last stage -> D
   std::shared_ptr<LayerNorm> norm;
+  std::shared_ptr<Linear> moments;  // (7 -> D), only with cfg.mask_moments
+  std::unique_ptr<MaskMoments> mask_moments;
 };
 
 class TemporalEncoder : public Module {

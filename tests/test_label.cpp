@@ -8,6 +8,7 @@
 #include <cstdlib>
 #include <filesystem>
 #include <fstream>
+#include <numbers>
 
 #include <opencv2/core.hpp>
 
@@ -247,4 +248,43 @@ TEST(Label, EvalCommandReportsAccuracyAgainstGroundTruth) {
   EXPECT_GT(a.mean_iou, 0.5);
   EXPECT_NEAR(data::spearman({1, 2, 3, 4}, {10, 20, 30, 45}), 1.0, 1e-12);
   EXPECT_NEAR(data::spearman({1, 2, 3, 4}, {4, 3, 2, 1}), -1.0, 1e-12);
+}
+
+// A trajectory whose tracker locked a quarter turn off for its first frames, then half a turn off, with an
+// invalid frame between and a true rotation that crosses ±π near the end: unwrapping restores the true
+// sequence, leaves the invalid frame alone, and changes nothing in a sequence without locks.
+TEST(Label, QuarterTurnLocksAreUnwrappedFromTheLastFrame) {
+  const double pi = std::numbers::pi;
+  std::vector<double> truth;
+  for (int t = 0; t < 30; ++t)
+    truth.push_back(std::remainder(2.6 + 0.04 * t, 2 * pi));  // crosses π at t ≈ 14
+  std::vector<std::array<double, 4>> e(truth.size());
+  std::vector<uint8_t> valid(truth.size(), 1);
+  for (size_t t = 0; t < truth.size(); ++t) {
+    const double lock = t < 6 ? pi / 2 : (t < 11 ? pi : 0.0);
+    e[t] = {0.1 * double(t), -0.2, 0.05, std::remainder(truth[t] + lock, 2 * pi)};
+  }
+  valid[8] = 0;
+  e[8] = {0, 0, 0, 0};
+  const std::vector<std::array<double, 4>> clean = [&] {
+    std::vector<std::array<double, 4>> c = e;
+    for (size_t t = 0; t < c.size(); ++t) c[t][3] = truth[t];
+    c[8] = {0, 0, 0, 0};
+    return c;
+  }();
+  data::unwrap_quarter_turns(e, valid);
+  for (size_t t = 0; t < e.size(); ++t) {
+    if (t == 8) {
+      EXPECT_EQ(e[t][3], 0.0) << "invalid frames stay as they are";
+      continue;
+    }
+    EXPECT_NEAR(std::remainder(e[t][3] - truth[t], 2 * pi), 0.0, 1e-12) << "frame " << t;
+    EXPECT_LE(std::abs(e[t][3]), pi + 1e-12) << "wrapped, frame " << t;
+    EXPECT_EQ(e[t][0], 0.1 * double(t)) << "only Δθ changes";
+  }
+  std::vector<std::array<double, 4>> unchanged = clean;
+  data::unwrap_quarter_turns(unchanged, valid);
+  for (size_t t = 0; t < clean.size(); ++t) EXPECT_EQ(unchanged[t][3], clean[t][3]) << "frame " << t;
+  std::vector<uint8_t> short_valid(3, 1);
+  EXPECT_THROW(data::unwrap_quarter_turns(unchanged, short_valid), std::invalid_argument);
 }

@@ -181,6 +181,42 @@ TEST(RuntimeModel, EveryPartEqualsTheTrainingModules) {
   EXPECT_EQ(model.info().world_model.adapter_widths, c.adapter_widths);
 }
 
+// The adapter's mask-moment branch (off in the fixture's model) on a mask-like last channel.
+TEST(RuntimeModel, AdapterWithMaskMomentsEqualsTheTrainingModule) {
+  nn::WorldModelConfig c = small_model();
+  c.mask_moments = true;
+  nn::WorldModel wm(c, uint64_t(5));
+  nn::Policy policy(small_policy(), uint64_t(6));
+  Rng rng(12);
+  perturb(wm, rng);
+  wm.eval(), policy.eval();
+  deploy::ModelInfo info;
+  info.world_model = c;
+  info.policy = small_policy();
+  info.sigma = {0.2, 0.15, 0.1, 0.3};
+  info.backbone = "test_backbone";
+  info.perception = {{"backbone", {{"type", "oriented_gradients"}}}, {"tracker", nlohmann::json::object()}};
+  const std::string path = (dir() / "moments.wmvs").string();
+  train::write_model_file(path, wm, policy, random_map(40, rng), info);
+  deploy::FrozenModel model(path);
+  ASSERT_TRUE(model.info().world_model.mask_moments);
+  deploy::InferenceWorkspace ws(model);
+  NoGradGuard ng;
+  Tensor x = Tensor::randn({1, c.in_channels, c.image_size, c.image_size}, rng);
+  x.narrow(1, c.in_channels - 1, 1).copy_(Tensor::uniform({1, 1, c.image_size, c.image_size}, rng, 0, 1));
+  std::vector<float> v(static_cast<size_t>(c.latent));
+  model.adapt(floats(x).data(), v.data(), ws);
+  const Tensor want = wm.adapter->forward(x);
+  expect_close(v, want, "adapter with mask moments");
+  // The branch matters, so the comparison above would see a runtime without it: zeroing its weights moves
+  // the output.
+  wm.adapter->moments->weight.copy_(Tensor::zeros(wm.adapter->moments->weight.shape()));
+  const std::vector<double> a = want.to_vector(), b = wm.adapter->forward(x).to_vector();
+  double diff = 0;
+  for (size_t i = 0; i < a.size(); ++i) diff = std::max(diff, std::abs(a[i] - b[i]));
+  EXPECT_GT(diff, 1e-3);
+}
+
 TEST(RuntimeModel, RefusesCorruptTruncatedForeignAndMismatchedFilesSayingWhy) {
   Fixture fx;
   const std::string bad = (dir() / "bad.wmvs").string();

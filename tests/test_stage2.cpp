@@ -762,6 +762,7 @@ TEST(Stage2Configs, ShippedConfigsLoadAndTheAblationsChangeWhatTheySay) {
     EXPECT_DOUBLE_EQ(full.loss.lambda_0, 0.05);
     EXPECT_TRUE(full.predicted_error_gain);
     EXPECT_EQ(full.world_model_path, "runs/" + set + "/stage1/best.safetensors");
+    EXPECT_FALSE(full.world_model.model.mask_moments) << set << ": the variant is not the default";
     const Stage2Config fea = load_stage2_config(root + set + "/stage2_no_future_alignment.json");
     EXPECT_EQ(fea.world_model.loss.lambda_f, 0.0);
     EXPECT_EQ(fea.world_model_path, "runs/" + set + "/stage1_no_future_alignment/best.safetensors");
@@ -776,6 +777,10 @@ TEST(Stage2Configs, ShippedConfigsLoadAndTheAblationsChangeWhatTheySay) {
     EXPECT_FALSE(neg.predicted_error_gain);
     EXPECT_EQ(neg.world_model_path, "runs/" + set + "/stage1_no_error_supervision/best.safetensors");
   }
+  const Stage2Config moments = load_stage2_config(root + "quick/stage2_mask_moments.json");
+  EXPECT_TRUE(moments.world_model.model.mask_moments);
+  EXPECT_EQ(moments.world_model_path, "runs/quick/stage1_mask_moments/best.safetensors");
+  EXPECT_EQ(moments.out, "runs/quick/stage2_mask_moments");
   const Stage2Config paper = load_stage2_config(root + "paper/stage2.json");
   EXPECT_EQ(paper.loop.max_epochs, 5000);
   EXPECT_EQ(paper.loop.patience, 200);

@@ -7,6 +7,7 @@
 #include <cstring>
 #include <filesystem>
 #include <fstream>
+#include <vector>
 
 #include "cli_util.h"
 #include "core/autograd.h"
@@ -160,13 +161,16 @@ TEST(TrialsCli, TinyRunWritesTheReportLogsAndFigures) {
   std::string line;
   int cycles = 0;
   nlohmann::json last;
+  std::vector<nlohmann::json> with_corners;
   while (std::getline(log, line)) {
     last = nlohmann::json::parse(line);
     if (!last.contains("summary")) {
       ++cycles;
-      for (const char* k :
-           {"t", "e_corner", "e_tag", "translation_mm", "rotation_deg", "d_hat", "e_hat", "reliable"})
+      for (const char* k : {"t", "e_corner", "e_tag", "translation_mm", "rotation_deg", "d_hat", "e_hat",
+                            "corners", "reliable"})
         EXPECT_TRUE(last.contains(k)) << k << ": " << line;
+      EXPECT_EQ(last["corners"].is_null(), last["e_corner"].is_null()) << line;
+      if (last["e_corner"].is_number()) with_corners.push_back(last);
       // d(ê) is the RMS of the logged ê.
       if (last["d_hat"].is_number()) {
         ASSERT_TRUE(last["e_hat"].is_array() && last["e_hat"].size() == 4) << line;
@@ -178,6 +182,17 @@ TEST(TrialsCli, TinyRunWritesTheReportLogsAndFigures) {
   }
   ASSERT_TRUE(last.contains("summary"));
   EXPECT_EQ(last["summary"]["cycles"], cycles);
+  // The logged corners are the ones E_corner was measured on, against the summary's goal corners.
+  ASSERT_FALSE(with_corners.empty());
+  const nlohmann::json& goal = last["summary"]["goal_corners"];
+  ASSERT_TRUE(goal.is_array() && goal.size() == 4);
+  for (const nlohmann::json& f : with_corners) {
+    ASSERT_EQ(f["corners"].size(), 4u);
+    double sq = 0;
+    for (int i = 0; i < 4; ++i)
+      for (int a = 0; a < 2; ++a) sq += std::pow(double(f["corners"][i][a]) - double(goal[i][a]), 2);
+    EXPECT_NEAR(std::sqrt(sq / 4), double(f["e_corner"]), 1e-9 * (1 + double(f["e_corner"])));
+  }
   EXPECT_TRUE(last["summary"]["metrics"].is_object());
   EXPECT_GE(cycles, 5);
   // The same trials one at a time (tiny.json runs 2 workers): identical per-cycle logs.

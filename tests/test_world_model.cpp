@@ -61,6 +61,64 @@ TEST(WorldModelGradients, VisualAdapter) {
   EXPECT_TRUE(gradcheck([&] { return adapter.forward(x); }, with(adapter.parameters(), {x})));
 }
 
+// With the mask-moment branch; the mask channel is kept positive (a mask's mass is never negative), and the
+// other channels stay N(0, 1).
+TEST(WorldModelGradients, VisualAdapterWithMaskMoments) {
+  WorldModelConfig cfg = WorldModelConfig::tiny();
+  cfg.mask_moments = true;
+  Rng rng(1);
+  VisualAdapter adapter(cfg, rng);
+  adapter.to(DType::F64);
+  randomize_norms(adapter, rng);
+  Tensor x = leaf({2, cfg.in_channels, cfg.image_size, cfg.image_size}, 2);
+  {
+    NoGradGuard ng;
+    x.narrow(1, cfg.in_channels - 1, 1)
+        .copy_(Tensor::uniform({2, 1, cfg.image_size, cfg.image_size}, rng, 0.2, 1.0, DType::F64));
+  }
+  EXPECT_TRUE(gradcheck([&] { return adapter.forward(x); }, with(adapter.parameters(), {x})));
+}
+
+// The shape summary against closed forms: a square of side a turned by θ about (u₀, v₀), drawn with
+// fractional coverage on a fine grid, has its centroid at (u₀, v₀), area a², no 2nd harmonic, and its
+// 4th-harmonic angle at 4θ + π (its corners, at θ + 45°, dominate); a 2:1 rectangle has its 2nd-harmonic
+// angle at 2θ.
+TEST(WorldModelStructure, MaskMomentsReadPositionScaleAndRotation) {
+  const int64_t S = 64, sub = 8;
+  auto draw = [&](double u0, double v0, double half_w, double half_h, double theta) {
+    std::vector<double> m(size_t(S * S), 0.0);
+    for (int64_t i = 0; i < S; ++i)
+      for (int64_t j = 0; j < S; ++j) {
+        int inside = 0;
+        for (int a = 0; a < sub; ++a)
+          for (int b = 0; b < sub; ++b) {
+            const double u = (double(j) + (b + 0.5) / sub) / S - 0.5 - u0;
+            const double v = (double(i) + (a + 0.5) / sub) / S - 0.5 - v0;
+            const double p = std::cos(theta) * u + std::sin(theta) * v,
+                         q = -std::sin(theta) * u + std::cos(theta) * v;
+            inside += std::abs(p) <= half_w && std::abs(q) <= half_h;
+          }
+        m[size_t(i * S + j)] = double(inside) / (sub * sub);
+      }
+    return Tensor::from_vector(m, {1, 1, S, S}, DType::F64);
+  };
+  const MaskMoments moments(1, S);
+  auto wrapped = [](double a) { return std::atan2(std::sin(a), std::cos(a)); };
+  for (double theta : {0.1, 0.3, -0.25}) {
+    const std::vector<double> f = moments.forward(draw(0.08, -0.05, 0.15, 0.15, theta)).to_vector();
+    EXPECT_NEAR(f[0], 4 * 0.08, 1e-3);
+    EXPECT_NEAR(f[1], 4 * -0.05, 1e-3);
+    EXPECT_NEAR(f[2], 0.5 * std::log((0.09 * S * S + 0.5) / double(S * S)), 2e-3);
+    EXPECT_NEAR(std::hypot(f[3], f[4]), 0.0, 1e-3) << "a square has no 2nd harmonic";
+    EXPECT_NEAR(wrapped(std::atan2(f[6], f[5]) - 4 * theta - M_PI), 0.0, 0.02) << "theta " << theta;
+    const std::vector<double> r = moments.forward(draw(0.0, 0.0, 0.2, 0.1, theta)).to_vector();
+    EXPECT_NEAR(std::atan2(r[4], r[3]), 2 * theta, 0.01) << "theta " << theta;
+  }
+  // An empty mask gives finite values.
+  for (double x : moments.forward(Tensor::zeros({1, 1, S, S}, DType::F64)).to_vector())
+    EXPECT_TRUE(std::isfinite(x));
+}
+
 TEST(WorldModelGradients, TemporalEncoderAndGoal) {
   WorldModelConfig cfg = WorldModelConfig::tiny();
   Rng rng(3);

@@ -119,6 +119,7 @@ nn::WorldModelConfig read_world_model_config(ConfigReader& r) {
   c.dynamics_hidden = r.integer_in("dynamics_hidden", 1, 1 << 16, c.dynamics_hidden);
   c.error_hidden = r.integer_in("error_hidden", 1, 1 << 16, c.error_hidden);
   c.normalize_proprio = r.boolean("normalize_proprio", c.normalize_proprio);
+  c.mask_moments = r.boolean("mask_moments", c.mask_moments);
   r.finish();
   return c;
 }

@@ -335,6 +335,7 @@ TrialResult run_trial(const TrialsConfig& cfg, const TrialMethod& method, const 
     res.series.tag_error.push_back(f.tag_error);
     res.series.translation_mm.push_back(f.translation_mm);
     res.series.rotation_deg.push_back(f.rotation_deg);
+    res.corners.push_back(f.corners);
     res.tcp.push_back(f.tcp);
   }
   if (res.tag_mode) {
@@ -393,6 +394,7 @@ std::string trial_jsonl(const TrialResult& r) {
                                          ? nlohmann::json{num(r.e_hat[k][0]), num(r.e_hat[k][1]),
                                                           num(r.e_hat[k][2]), num(r.e_hat[k][3])}
                                          : nlohmann::json(nullptr)},
+                           {"corners", k < r.corners.size() ? corners_json(r.corners[k]) : nullptr},
                            {"reliable", bool(r.reliable[k])}};
     out += line.dump() + "\n";
   }

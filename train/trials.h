@@ -73,6 +73,7 @@ struct TrialResult {
   std::optional<TrialMetrics> metrics;       // tag mode, when the trial has a valid initial frame
   std::string metrics_error;
   std::optional<TagCorners> goal_corners, initial_corners, best_corners;
+  std::vector<std::optional<TagCorners>> corners;  // the evaluator's detection per cycle (evaluation only)
   int64_t best_step = -1;  // t★ (tag mode) or the minimum TCP translation error's step
   cv::Mat best_frame;      // RGB of the best step (kept only when asked)
   double wall_s = 0;
@@ -125,7 +126,8 @@ TrialResult run_trial(const TrialsConfig& cfg, const deploy::FrozenModel& model,
 
 // Per-cycle log: one JSON object per control cycle ({"t", "e_corner" (null without corners), "e_tag",
 // "translation_mm", "rotation_deg", "tcp_translation_mm", "tcp_rotation_deg", "d_hat", "e_hat" ([Δx, Δy,
-// Δlog s, Δθ] in σ units, null without a learned error), "reliable"}), then
+// Δlog s, Δθ] in σ units, null without a learned error), "corners" (the evaluator's tag corners, px, null
+// when missing), "reliable"}), then
 // one line {"summary": trial_summary_json(result)}.
 std::string trial_jsonl(const TrialResult& result);
 nlohmann::json trial_summary_json(const TrialResult& result);

@@ -199,6 +199,7 @@ FrozenModel::FrozenModel(const std::string& path) {
   }
   adapter_proj_ = bind.linear(a + "proj", c * s * s, D);
   adapter_norm_ = bind.norm(a + "norm", D);
+  if (m.mask_moments) adapter_moments_ = bind.linear(a + "moments", nn::MaskMoments::kFeatures, D);
 
   // Encoder, dynamics, error head.
   const std::string e = "world_model.encoder.";
@@ -242,6 +243,7 @@ InferenceWorkspace::InferenceWorkspace(const FrozenModel& model) {
   pong.assign(size_t(model.adapter_floats_), 0.0f);
   pooled.assign(size_t(m.in_channels * m.pool * m.pool), 0.0f);
   anchor.assign(size_t(D), 0.0f);
+  moments.assign(size_t(nn::MaskMoments::kFeatures), 0.0f);
   x.assign(size_t(L * D), 0.0f);
   h.assign(size_t(L * D), 0.0f);
   qkv.assign(size_t(L * 3 * D), 0.0f);
@@ -277,6 +279,12 @@ void FrozenModel::adapt(const float* input, float* v, InferenceWorkspace& ws) co
   adapter_proj_.forward(x, 1, v);
   inf::add_inplace(v, ws.anchor.data(), D);
   inf::layer_norm(v, 1, D, adapter_norm_.w, adapter_norm_.b, kNormEps, v);
+  if (m.mask_moments) {  // v += moments(shape summary of the last channel), as nn::VisualAdapter
+    inf::mask_moments(input + (m.in_channels - 1) * m.image_size * m.image_size, m.image_size,
+                      ws.moments.data());
+    adapter_moments_.forward(ws.moments.data(), 1, ws.anchor.data());
+    inf::add_inplace(v, ws.anchor.data(), D);
+  }
 }
 
 void FrozenModel::run_stack(const FrozenStack& stack, float* x, int64_t L, int64_t keep,

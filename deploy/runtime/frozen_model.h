@@ -47,6 +47,7 @@ class InferenceWorkspace {
   friend class FrozenModel;
   std::vector<float> ping, pong;                   // adapter stages (C·S·S)
   std::vector<float> pooled, anchor;               // adapter anchor branch
+  std::vector<float> moments;                      // the mask's shape summary (nn::MaskMoments)
   std::vector<float> x, h, qkv, attn, ff, scores;  // Transformer stacks (tokens × width)
   std::vector<float> tokens;                       // token inputs (tokens × token_in)
   std::vector<float> mlp_in, mlp_a, mlp_b;         // heads
@@ -106,6 +107,7 @@ class FrozenModel {
   std::vector<FrozenNorm> gn_;
   FrozenLinear adapter_proj_;
   FrozenNorm adapter_norm_;
+  FrozenLinear adapter_moments_;  // (7 -> D), bound only with mask_moments
   // encoder
   FrozenProprio enc_proprio_, dyn_proprio_, pol_proprio_;
   FrozenLinear tok_;

@@ -185,4 +185,34 @@ void adaptive_avg_pool(const float* x, int64_t C, int64_t S, int64_t p, float* y
     }
 }
 
+void mask_moments(const float* mask, int64_t S, float* y) {
+  // mask (S,S) -> y (7); cell (i, j) sits at u = (j + ½)/S − ½, v = (i + ½)/S − ½.
+  auto coord = [S](int64_t k) { return (double(k) + 0.5) / double(S) - 0.5; };
+  double mass = 0, su = 0, sv = 0;
+  for (int64_t i = 0; i < S; ++i)
+    for (int64_t j = 0; j < S; ++j) {
+      const double m = mask[i * S + j];
+      mass += m, su += m * coord(j), sv += m * coord(i);
+    }
+  const double floored = mass + 1e-6;  // the training module's floor: an empty mask averages to 0
+  const double mean_u = su / floored, mean_v = sv / floored;
+  double r2 = 0, r4 = 0, re2 = 0, im2 = 0, re4 = 0, im4 = 0;
+  for (int64_t i = 0; i < S; ++i)
+    for (int64_t j = 0; j < S; ++j) {
+      const double m = mask[i * S + j];
+      const double du = coord(j) - mean_u, dv = coord(i) - mean_v;
+      const double a = du * du - dv * dv, b = 2 * du * dv, r = du * du + dv * dv;  // (du + i dv)²
+      r2 += m * r, r4 += m * r * r, re2 += m * a, im2 += m * b, re4 += m * (a * a - b * b),
+          im4 += m * 2 * a * b;
+    }
+  const double norm2 = r2 / floored + 1e-9, norm4 = r4 / floored + 1e-12;
+  y[0] = float(4 * mean_u);
+  y[1] = float(4 * mean_v);
+  y[2] = float(0.5 * std::log((mass + 0.5) / double(S * S)));
+  y[3] = float(re2 / floored / norm2);
+  y[4] = float(im2 / floored / norm2);
+  y[5] = float(re4 / floored / norm4);
+  y[6] = float(im4 / floored / norm4);
+}
+
 }  // namespace wm::nn::inference

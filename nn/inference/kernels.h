@@ -42,4 +42,7 @@ void group_norm_gelu(const float* x, int64_t C, int64_t P, int groups, const flo
 // Adaptive average pooling x (C,S,S) -> y (C,p,p): cell i covers [⌊i·S/p⌋, ⌈(i+1)·S/p⌉), as torch.
 void adaptive_avg_pool(const float* x, int64_t C, int64_t S, int64_t p, float* y);
 
+// The mask's shape summary of nn::MaskMoments: mask (S,S) -> y (7), sums in double.
+void mask_moments(const float* mask, int64_t S, float* y);
+
 }  // namespace wm::nn::inference

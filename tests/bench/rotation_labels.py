@@ -10,7 +10,8 @@ locked onto a four-sided target a quarter or a half turn off) is a frame whose r
 It also reads the rotation off the adapter input's mask channel alone (channel 32 of the 33×32×32 input,
 current against the goal's): the angle difference of the mask's 2nd and 4th angular moments about its
 centroid, in pixel units (cells are W/32 × H/32 px). That tells whether the model's input holds the
-rotation that the labels ask for.
+rotation that the labels ask for, split by whether the mask touches the frame's edge (then it is the
+board cut off there, and its moments no longer turn with the board alone).
 
   /usr/bin/python3 tests/bench/rotation_labels.py RAW.h5 FEATURES.h5 [--split train|val|test|all]
 """
@@ -61,7 +62,7 @@ def main():
     height = int(feat.attrs.get("frame_height", 480))
     cell_w, cell_h = width / 32.0, height / 32.0
 
-    truth_rot, label_rot, truth_scale, label_scale, mask2, mask4 = [], [], [], [], [], []
+    truth_rot, label_rot, truth_scale, label_scale, mask2, mask4, cut = [], [], [], [], [], [], []
     trajectories = flipped_trajectories = 0
     for split in splits:
         for index in feat["split/" + split][:]:
@@ -83,6 +84,8 @@ def main():
                 c2, c4 = mask_angles(masks[t], cell_w, cell_h)
                 mask2.append(wrap(2 * (c2 - g2)) / 2)
                 mask4.append(wrap(4 * (c4 - g4)) / 4)
+                m = masks[t]
+                cut.append(bool(m[0].any() or m[-1].any() or m[:, 0].any() or m[:, -1].any()))  # at the edge
                 flipped |= abs(wrap(e[t, 3] - rot)) > np.pi / 4
             trajectories += 1
             flipped_trajectories += flipped
@@ -108,13 +111,16 @@ def main():
     print(f"Scale: |Δlog s| label error median {np.median(np.abs(LS - S)):.4f}, mean "
           f"{np.abs(LS - S).mean():.4f} (label std {LS.std():.4f}, correlation {np.corrcoef(LS, S)[0, 1]:.3f}).")
     print("\nRotation read off the adapter input's mask channel alone (current vs goal), against the label:\n")
-    print("| mask moment | median error (deg) | mean | median on frames without quarter-turn errors |")
-    print("|---|---:|---:|---:|")
+    C = np.array(cut)
+    print("| mask moment | median error (deg) | mean | median on frames without quarter-turn errors | "
+          f"mean, mask inside the frame ({100 * (~C).mean():.0f} %) | mean, mask cut by its edge |")
+    print("|---|---:|---:|---:|---:|---:|")
     for name, p in [("2nd (ellipse axis)", np.array(mask2)), ("4th (four-fold)", np.array(mask4))]:
         e_mask = np.degrees(np.abs(wrap(p - L)))
         good = np.isfinite(e_mask)
         print(f"| {name} | {np.median(e_mask[good]):.2f} | {e_mask[good].mean():.2f} | "
-              f"{np.median(e_mask[good & ~quarter]):.2f} |")
+              f"{np.median(e_mask[good & ~quarter]):.2f} | {e_mask[good & ~C].mean():.2f} | "
+              f"{e_mask[good & C].mean():.2f} |")
 
 
 if __name__ == "__main__":
