@@ -32,8 +32,10 @@ struct LabelConfig {
   bool has_intrinsics = false;  // "camera": {fx, fy, cx, cy}; else the raw file's collection config
   deploy::Intrinsics intrinsics;
   int threads = 0;  // trajectories labeled in parallel (0 = OpenMP's thread count)
-  // Takes the tracker's quarter-turn locks out of the Δθ labels (unwrap_quarter_turns below).
-  bool unwrap_quarter_turns = true;
+  // Takes the tracker's quarter-turn locks out of the Δθ labels (unwrap_quarter_turns below). Off by
+  // default: the corrected labels made the quick models converge less often in closed loop (BENCHMARKS,
+  // Labeling); configs/label/unwrap_quarter_turns.json turns it on.
+  bool unwrap_quarter_turns = false;
   std::string json;
 };
 

@@ -287,4 +287,11 @@ TEST(Label, QuarterTurnLocksAreUnwrappedFromTheLastFrame) {
   for (size_t t = 0; t < clean.size(); ++t) EXPECT_EQ(unchanged[t][3], clean[t][3]) << "frame " << t;
   std::vector<uint8_t> short_valid(3, 1);
   EXPECT_THROW(data::unwrap_quarter_turns(unchanged, short_valid), std::invalid_argument);
+  // Off in the default label config, on in the shipped variant that differs from it only there.
+  const std::string root = kSource + "/configs/label/";
+  const data::LabelConfig plain = data::load_label_config(root + "default.json");
+  const data::LabelConfig unwrapped = data::load_label_config(root + "unwrap_quarter_turns.json");
+  EXPECT_FALSE(plain.unwrap_quarter_turns);
+  EXPECT_TRUE(unwrapped.unwrap_quarter_turns);
+  EXPECT_EQ(unwrapped.backbone.orientation_weight, plain.backbone.orientation_weight);
 }
