@@ -19,6 +19,7 @@
 #include <string>
 #include <vector>
 
+#include "bench_common.h"
 #include "core/autograd.h"
 #include "core/memory.h"
 #include "core/ops/conv.h"
@@ -80,22 +81,19 @@ int main(int argc, char** argv) {
   int64_t n = 832;
   int reps = 10, threads = 2;
   std::string filter;
-  for (int i = 1; i < argc; ++i) {
-    const std::string a = argv[i];
-    const char* v = i + 1 < argc ? argv[i + 1] : nullptr;
-    if (a == "--n" && v) {
-      n = std::atoll(v), ++i;
-    } else if (a == "--reps" && v) {
-      reps = std::atoi(v), ++i;
-    } else if (a == "--threads" && v) {
-      threads = std::atoi(v), ++i;
-    } else if (a == "--filter" && v) {
-      filter = v, ++i;
-    } else {
-      std::fprintf(stderr, "usage: %s [--n 832] [--reps 10] [--threads 2] [--filter SUBSTRING]\n", argv[0]);
-      return a == "--help" || a == "-h" ? 0 : 1;
-    }
-  }
+  const int code =
+      bench::Args(
+          "bench_adapter_convs",
+          "usage: bench_adapter_convs [--n 832] [--reps 10] [--threads 2] [--filter SUBSTRING]\n"
+          "Times each layer of the visual adapter's stack (forward and backward, float32) on a batch\n"
+          "of --n maps, one Markdown row per layer; --filter keeps the rows whose name\n"
+          "contains SUBSTRING.\n")
+          .integer("--n", n, int64_t(1))
+          .integer("--reps", reps, 1)
+          .integer("--threads", threads, 1)
+          .text("--filter", filter)
+          .parse(argc, argv);
+  if (code >= 0) return code;
   omp_set_num_threads(threads);
 
   std::vector<Layer> layers = {

@@ -9,6 +9,7 @@
 #include <string>
 #include <vector>
 
+#include "bench_common.h"
 #include "core/autograd.h"
 #include "core/ops/attention.h"
 #include "core/ops/layer_norm.h"
@@ -49,18 +50,14 @@ void row(const char* what, const char* shape, const std::function<void()>& fn) {
 }  // namespace
 
 int main(int argc, char** argv) {
-  for (int i = 1; i < argc; ++i) {
-    std::string a = argv[i];
-    if (a == "--help" || a == "-h") {
-      std::printf(
+  const int code =
+      bench::Args(
+          "bench_attention",
           "usage: bench_attention\n"
           "Times float32 layer_norm on (704,256) and attention at B=64, H=8, T=11, Dh=32 (forward, and\n"
-          "forward + backward), median (min) of 50 after warm-up, on 1 thread and on all threads.\n");
-      return 0;
-    }
-    std::fprintf(stderr, "bench_attention: unknown argument '%s' (see --help)\n", a.c_str());
-    return 2;
-  }
+          "forward + backward), median (min) of 50 after warm-up, on 1 thread and on all threads.\n")
+          .parse(argc, argv);
+  if (code >= 0) return code;
   Rng rng(1);
   std::printf("| op (float32) | shape | 1 thread: median (min) µs | %d threads: median (min) µs |\n",
               kAllThreads);

@@ -22,28 +22,18 @@ double stack_flops(int64_t L, int64_t D, int64_t FF, int layers) {
 int main(int argc, char** argv) {
   std::vector<int> batches = {16, 64};
   int warmup = 3, iters = 10, threads = 2, T = 11;
-  for (int i = 1; i < argc; ++i) {
-    std::string a = argv[i];
-    if (a == "--help" || a == "-h") {
-      std::printf(
-          "usage: bench_encoder [--batches 16,64] [--iters 10] [--warmup 3] [--threads 2]\n"
-          "Times forward + backward + AdamW of the 8-layer causal Transformer stack (d 256, 8 heads, FF "
-          "512)\n"
-          "on B x 11 tokens and prints a Markdown table and a JSON line.\n");
-      return 0;
-    } else if (a == "--batches" && i + 1 < argc) {
-      batches = bench::parse_int_list(argv[++i]);
-    } else if (a == "--iters" && i + 1 < argc) {
-      iters = std::atoi(argv[++i]);
-    } else if (a == "--warmup" && i + 1 < argc) {
-      warmup = std::atoi(argv[++i]);
-    } else if (a == "--threads" && i + 1 < argc) {
-      threads = std::atoi(argv[++i]);
-    } else {
-      std::fprintf(stderr, "bench_encoder: unknown argument '%s' (see --help)\n", a.c_str());
-      return 2;
-    }
-  }
+  const int code =
+      bench::Args("bench_encoder",
+                  "usage: bench_encoder [--batches 16,64] [--iters 10] [--warmup 3] [--threads 2]\n"
+                  "Times forward + backward + AdamW of the 8-layer causal Transformer stack (d 256, "
+                  "8 heads, FF 512)\n"
+                  "on B x 11 tokens and prints a Markdown table and a JSON line.\n")
+          .integers("--batches", batches)
+          .integer("--iters", iters, 1)
+          .integer("--warmup", warmup)
+          .integer("--threads", threads, 1)
+          .parse(argc, argv);
+  if (code >= 0) return code;
   omp_set_num_threads(threads);
   Rng rng(0);
   nn::TransformerConfig cfg{256, 8, 512, 8, true};

@@ -121,33 +121,19 @@ std::string frame_name(const char* symbol) {
 
 int main(int argc, char** argv) {
   int frames = 30, warmup = 5, top = 12;
-  for (int i = 1; i < argc; ++i) {
-    const std::string a = argv[i];
-    if (a == "--help" || a == "-h") {
-      std::printf(
+  const int code =
+      bench::Args(
+          "bench_perception_allocations",
           "usage: bench_perception_allocations [--frames 30] [--warmup 5] [--top 12]\n"
           "Counts the heap allocations (malloc, calloc, realloc, posix_memalign, aligned_alloc, memalign)\n"
           "of TrackerPerception::process over --frames simulated frames after --warmup frames, and lists\n"
           "the --top calls they come from (the outermost OpenCV function, else the first frame of this\n"
-          "executable), sampled. Prints a Markdown table and a JSON line.\n");
-      return 0;
-    }
-    if (i + 1 >= argc) {
-      std::fprintf(stderr, "bench_perception_allocations: %s needs a value\n", a.c_str());
-      return 2;
-    }
-    const int v = std::atoi(argv[++i]);
-    if (a == "--frames" && v > 0)
-      frames = v;
-    else if (a == "--warmup" && v >= 1)
-      warmup = v;
-    else if (a == "--top" && v > 0)
-      top = v;
-    else {
-      std::fprintf(stderr, "bench_perception_allocations: bad option %s %d\n", a.c_str(), v);
-      return 2;
-    }
-  }
+          "executable), sampled. Prints a Markdown table and a JSON line.\n")
+          .integer("--frames", frames, 1)
+          .integer("--warmup", warmup, 1)
+          .integer("--top", top, 1)
+          .parse(argc, argv);
+  if (code >= 0) return code;
   omp_set_num_threads(2);
   {
     void* warm[4];

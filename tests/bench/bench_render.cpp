@@ -18,14 +18,12 @@ using namespace wm::deploy;
 
 namespace {
 
-void usage(const char* argv0) {
-  std::printf(
-      "usage: %s [--frames N] [--threads 1,2] [--distractor] [--detect]\n"
-      "  --frames N     frames timed per thread count (default 200)\n"
-      "  --threads L    comma-separated OpenMP thread counts (default 1,2)\n"
-      "  --distractor   enable the moving distractor ball\n"
-      "  --detect       also time TagDetector::detect on the rendered frames\n",
-      argv0);
+std::string usage_text() {
+  return "usage: bench_render [--frames N] [--threads 1,2] [--distractor] [--detect]\n"
+         "  --frames N     frames timed per thread count (default 200)\n"
+         "  --threads L    comma-separated OpenMP thread counts (default 1,2)\n"
+         "  --distractor   enable the moving distractor ball\n"
+         "  --detect       also time TagDetector::detect on the rendered frames\n";
 }
 
 // A plausible arm pose: links from the base up to the board held ~0.45 m in front of the robot.
@@ -55,23 +53,13 @@ int main(int argc, char** argv) {
   int frames = 200;
   std::vector<int> threads = {1, 2};
   bool distractor = false, detect = false;
-  for (int i = 1; i < argc; ++i) {
-    if (!std::strcmp(argv[i], "--help") || !std::strcmp(argv[i], "-h")) {
-      usage(argv[0]);
-      return 0;
-    } else if (!std::strcmp(argv[i], "--frames") && i + 1 < argc) {
-      frames = std::max(1, std::atoi(argv[++i]));
-    } else if (!std::strcmp(argv[i], "--threads") && i + 1 < argc) {
-      threads = wm::bench::parse_int_list(argv[++i]);
-    } else if (!std::strcmp(argv[i], "--distractor")) {
-      distractor = true;
-    } else if (!std::strcmp(argv[i], "--detect")) {
-      detect = true;
-    } else {
-      usage(argv[0]);
-      return 2;
-    }
-  }
+  const int code = wm::bench::Args("bench_render", usage_text())
+                       .integer("--frames", frames, 1)
+                       .integers("--threads", threads)
+                       .flag("--distractor", distractor)
+                       .flag("--detect", detect)
+                       .parse(argc, argv);
+  if (code >= 0) return code;
   wm::ConfigReader reader = wm::ConfigReader::from_string(
       distractor ? R"({"distractor": {"enabled": true}})" : "{}", "bench_render");
   SceneConfig cfg = parse_scene_config(reader);

@@ -17,10 +17,9 @@ using namespace wm::deploy;
 
 int main(int argc, char** argv) {
   int warmup = 20, iters = 200, frames = 40, threads = 2;
-  for (int i = 1; i < argc; ++i) {
-    std::string a = argv[i];
-    if (a == "--help" || a == "-h") {
-      std::printf(
+  const int code =
+      bench::Args(
+          "bench_servo",
           "usage: bench_servo [--iters 200] [--frames 40] [--threads 2]\n"
           "Times the runtime's control cycle at paper sizes: the model part (adapter on the new frame,\n"
           "encoder over the ring buffer of 11 keyframes, error head, policy; ServoController::update) over\n"
@@ -29,25 +28,12 @@ int main(int argc, char** argv) {
           "moving toward its goal (rendered beforehand, not timed). Prints a Markdown table and a JSON "
           "line.\n"
           "Compare the model part against ../shared/anchors/run_torch_anchor.sh --skip encoder stage1 "
-          "stage2.\n");
-      return 0;
-    }
-    if (i + 1 >= argc) {
-      std::fprintf(stderr, "bench_servo: %s needs a value\n", a.c_str());
-      return 2;
-    }
-    const int v = std::atoi(argv[++i]);
-    if (a == "--iters")
-      iters = v;
-    else if (a == "--frames")
-      frames = v;
-    else if (a == "--threads")
-      threads = v;
-    else {
-      std::fprintf(stderr, "bench_servo: unknown option %s\n", a.c_str());
-      return 2;
-    }
-  }
+          "stage2.\n")
+          .integer("--iters", iters, 1)
+          .integer("--frames", frames, 2)
+          .integer("--threads", threads, 1)
+          .parse(argc, argv);
+  if (code >= 0) return code;
   omp_set_num_threads(threads);
 
   // A paper-size model with random weights and an oriented-gradient channel map.

@@ -19,28 +19,19 @@ using namespace wm;
 int main(int argc, char** argv) {
   std::vector<int> batches = {16, 64};
   int warmup = 2, iters = 10, threads = 2;
-  for (int i = 1; i < argc; ++i) {
-    std::string a = argv[i];
-    if (a == "--help" || a == "-h") {
-      std::printf(
-          "usage: bench_stage1 [--batches 16,64] [--iters 10] [--warmup 2] [--threads 2]\n"
-          "Times one Stage 1 train step of the paper-size world model (forward, backward, AdamW) on random\n"
-          "batches and prints a Markdown table and a JSON line. Compare with\n"
-          "../shared/anchors/run_torch_anchor.sh --skip encoder stage2 deploy in the same sitting.\n");
-      return 0;
-    } else if (a == "--batches" && i + 1 < argc) {
-      batches = bench::parse_int_list(argv[++i]);
-    } else if (a == "--iters" && i + 1 < argc) {
-      iters = std::atoi(argv[++i]);
-    } else if (a == "--warmup" && i + 1 < argc) {
-      warmup = std::atoi(argv[++i]);
-    } else if (a == "--threads" && i + 1 < argc) {
-      threads = std::atoi(argv[++i]);
-    } else {
-      std::fprintf(stderr, "bench_stage1: unknown argument '%s' (see --help)\n", a.c_str());
-      return 2;
-    }
-  }
+  const int code =
+      bench::Args("bench_stage1",
+                  "usage: bench_stage1 [--batches 16,64] [--iters 10] [--warmup 2] [--threads 2]\n"
+                  "Times one Stage 1 train step of the paper-size world model (forward, backward, AdamW) on "
+                  "random\n"
+                  "batches and prints a Markdown table and a JSON line. Compare with\n"
+                  "../shared/anchors/run_torch_anchor.sh --skip encoder stage2 deploy in the same sitting.\n")
+          .integers("--batches", batches)
+          .integer("--iters", iters, 1)
+          .integer("--warmup", warmup)
+          .integer("--threads", threads, 1)
+          .parse(argc, argv);
+  if (code >= 0) return code;
   omp_set_num_threads(threads);
   keep_freed_memory();  // as the wmvs tool does: scratch outside the tensor pool stays mapped
   const nn::WorldModelConfig cfg;

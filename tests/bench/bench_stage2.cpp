@@ -22,10 +22,9 @@ int main(int argc, char** argv) {
   std::vector<int> batches = {16, 64};
   int warmup = 2, iters = 10, threads = 2;
   std::string latents_mode = "full";
-  for (int i = 1; i < argc; ++i) {
-    std::string a = argv[i];
-    if (a == "--help" || a == "-h") {
-      std::printf(
+  const int code =
+      bench::Args(
+          "bench_stage2",
           "usage: bench_stage2 [--batches 16,64] [--iters 10] [--warmup 2] [--threads 2]\n"
           "                    [--latents full|cached|both]\n"
           "Times one Stage 2 train step of the paper-size policy on the frozen paper-size world model\n"
@@ -37,28 +36,14 @@ int main(int argc, char** argv) {
           "--latents cached: the step on latents computed beforehand, as `wmvs train` runs it (the frozen\n"
           "world model's z_t, z_g come from its latent cache); compare with "
           "tests/bench/torch_stage2_cached.py.\n"
-          "both: the full step, then the cached one.\n");
-      return 0;
-    } else if (a == "--batches" && i + 1 < argc) {
-      batches = bench::parse_int_list(argv[++i]);
-    } else if (a == "--iters" && i + 1 < argc) {
-      iters = std::atoi(argv[++i]);
-    } else if (a == "--warmup" && i + 1 < argc) {
-      warmup = std::atoi(argv[++i]);
-    } else if (a == "--latents" && i + 1 < argc) {
-      latents_mode = argv[++i];
-      if (latents_mode != "full" && latents_mode != "cached" && latents_mode != "both") {
-        std::fprintf(stderr, "bench_stage2: --latents takes full, cached or both, not '%s'\n",
-                     latents_mode.c_str());
-        return 2;
-      }
-    } else if (a == "--threads" && i + 1 < argc) {
-      threads = std::atoi(argv[++i]);
-    } else {
-      std::fprintf(stderr, "bench_stage2: unknown argument '%s' (see --help)\n", a.c_str());
-      return 2;
-    }
-  }
+          "both: the full step, then the cached one.\n")
+          .integers("--batches", batches)
+          .integer("--iters", iters, 1)
+          .integer("--warmup", warmup)
+          .text("--latents", latents_mode, {"full", "cached", "both"})
+          .integer("--threads", threads, 1)
+          .parse(argc, argv);
+  if (code >= 0) return code;
   omp_set_num_threads(threads);
   keep_freed_memory();  // as the wmvs tool does: scratch outside the tensor pool stays mapped
   const nn::WorldModelConfig cfg;

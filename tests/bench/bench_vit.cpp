@@ -26,28 +26,19 @@ double forward_flops() {
 int main(int argc, char** argv) {
   int warmup = 2, iters = 10, threads = 2;
   bool hf = false;
-  for (int i = 1; i < argc; ++i) {
-    std::string a = argv[i];
-    if (a == "--help" || a == "-h") {
-      std::printf(
+  const int code =
+      bench::Args(
+          "bench_vit",
           "usage: bench_vit [--iters 10] [--warmup 2] [--threads 2] [--hf-pos]\n"
           "Times Dinov2Backbone::describe (DINOv2 ViT-S/14, 448x448 image, 1025 tokens, random weights)\n"
           "and prints a Markdown table row and a JSON line. --hf-pos uses the Hugging Face position\n"
-          "interpolation (same cost).\n");
-      return 0;
-    } else if (a == "--iters" && i + 1 < argc) {
-      iters = std::max(1, std::atoi(argv[++i]));
-    } else if (a == "--warmup" && i + 1 < argc) {
-      warmup = std::atoi(argv[++i]);
-    } else if (a == "--threads" && i + 1 < argc) {
-      threads = std::atoi(argv[++i]);
-    } else if (a == "--hf-pos") {
-      hf = true;
-    } else {
-      std::fprintf(stderr, "bench_vit: unknown argument '%s' (see --help)\n", a.c_str());
-      return 2;
-    }
-  }
+          "interpolation (same cost).\n")
+          .integer("--iters", iters, 1)
+          .integer("--warmup", warmup)
+          .integer("--threads", threads, 1)
+          .flag("--hf-pos", hf)
+          .parse(argc, argv);
+  if (code >= 0) return code;
   omp_set_num_threads(threads);
 
   // Through a real file, as the runtime loads it.

@@ -19,11 +19,19 @@ int main(int argc, char** argv) {
   std::string weights;
   int reps = 10;
   std::vector<int> threads{1, 2};
-  for (int i = 1; i + 1 < argc; i += 2) {
-    if (!std::strcmp(argv[i], "--weights")) weights = argv[i + 1];
-    if (!std::strcmp(argv[i], "--reps")) reps = std::atoi(argv[i + 1]);
-    if (!std::strcmp(argv[i], "--threads")) threads = bench::parse_int_list(argv[i + 1]);
-  }
+  const int code =
+      bench::Args(
+          "bench_vsnet",
+          "usage: bench_vsnet [--weights DIR/vsnet.safetensors] [--reps 10] [--threads 1,2]\n"
+          "Times one VSNet-E2H training step at the default config (4 trajectories x 8 frames, 256\n"
+          "pairs) and the runtime estimator's predict() on a 640x480 frame, median over --reps after a\n"
+          "warm-up, one Markdown row per thread count. Without --weights the network is freshly\n"
+          "initialized (the timing does not depend on the values).\n")
+          .text("--weights", weights)
+          .integer("--reps", reps, 1)
+          .integers("--threads", threads)
+          .parse(argc, argv);
+  if (code >= 0) return code;
   const nn::VsNetConfig cfg;
   nn::VsNet net(cfg, 0);
   if (weights.empty()) {  // freshly initialized weights: the timing does not depend on their values
