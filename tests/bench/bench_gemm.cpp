@@ -19,13 +19,12 @@
 #include <chrono>
 #include <cstdint>
 #include <cstdio>
-#include <cstdlib>
-#include <cstring>
 #include <functional>
 #include <random>
 #include <string>
 #include <vector>
 
+#include "bench_common.h"
 #include "core/gemm.h"
 
 namespace {
@@ -36,47 +35,11 @@ struct Options {
   std::string filter;
 };
 
-void usage(const char* argv0) {
-  std::printf(
-      "usage: %s [--reps N] [--threads 1,2] [--filter SUBSTRING]\n"
-      "  --reps N          timed repetitions per row after warm-up (median reported; default 50)\n"
-      "  --threads LIST    comma-separated OpenMP thread counts (default 1,2)\n"
-      "  --filter S        only rows whose label contains S (e.g. 704x256x512, eigen, batched)\n",
-      argv0);
-}
-
-bool parse(int argc, char** argv, Options& o) {
-  for (int i = 1; i < argc; ++i) {
-    const std::string a = argv[i];
-    auto next = [&]() -> const char* { return i + 1 < argc ? argv[++i] : nullptr; };
-    if (a == "--help" || a == "-h") {
-      usage(argv[0]);
-      std::exit(0);
-    } else if (a == "--reps") {
-      const char* v = next();
-      if (!v || (o.reps = std::atoi(v)) <= 0) return false;
-    } else if (a == "--threads") {
-      const char* v = next();
-      if (!v) return false;
-      o.threads.clear();
-      for (const char* p = v; *p;) {
-        const int t = std::atoi(p);
-        if (t <= 0) return false;
-        o.threads.push_back(t);
-        p = std::strchr(p, ',');
-        if (!p) break;
-        ++p;
-      }
-    } else if (a == "--filter") {
-      const char* v = next();
-      if (!v) return false;
-      o.filter = v;
-    } else {
-      return false;
-    }
-  }
-  return true;
-}
+const char* const kUsage =
+    "usage: bench_gemm [--reps N] [--threads 1,2] [--filter SUBSTRING]\n"
+    "  --reps N          timed repetitions per row after warm-up (median reported; default 50)\n"
+    "  --threads LIST    comma-separated OpenMP thread counts (default 1,2)\n"
+    "  --filter S        only rows whose label contains S (e.g. 704x256x512, eigen, batched)\n";
 
 template <class T>
 std::vector<T> random_vec(int64_t n, uint32_t seed) {
@@ -161,10 +124,12 @@ void bench_eigen(const Options& o, int64_t M, int64_t N, int64_t K) {
 
 int main(int argc, char** argv) {
   Options o;
-  if (!parse(argc, argv, o)) {
-    usage(argv[0]);
-    return 2;
-  }
+  const int code = wm::bench::Args("bench_gemm", kUsage)
+                       .integer("--reps", o.reps, 1)
+                       .integers("--threads", o.threads)
+                       .text("--filter", o.filter)
+                       .parse(argc, argv);
+  if (code >= 0) return code;
 #ifdef __AVX512F__
   std::printf("kernels: AVX-512, OpenMP max threads %d\n\n", omp_get_max_threads());
 #else
